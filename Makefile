@@ -1,0 +1,38 @@
+# hhcal: every target creates or reuses the project's own virtual environment (.venv).
+SHELL := /bin/bash
+PY := .venv/bin/python
+STAMP := .venv/.hhcal-installed
+
+.PHONY: setup test synth-bench bench-models bench-render bench-calib ablation clean
+
+setup: $(STAMP)
+
+# System package: Dr.Jit's LLVM backend needs libLLVM >= 17 (SPEC 10: 15/16 abort on min/max).
+# Installed only when missing; needs root (CI and these machines run as root).
+$(STAMP): pyproject.toml
+	@bash .ci/system-deps.sh
+	@test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+synth-bench: $(STAMP)
+	.venv/bin/hhcal bench
+
+bench-models: $(STAMP)
+	$(PY) -m harness.bench_models
+
+bench-render: $(STAMP)
+	$(PY) -m harness.bench_render
+
+bench-calib: $(STAMP)
+	$(PY) -m harness.bench_calib
+
+ablation: $(STAMP)
+	.venv/bin/hhcal ablate --sweep scenes/ablation_default.toml --out reports/out/ablation
+
+clean:
+	rm -rf .venv reports/out .cache

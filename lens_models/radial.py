@@ -1,0 +1,261 @@
+"""Radially symmetric lenses with an OCamCalib affine: ocam, ame, raytable.
+
+A model of this family is its meridional ray family: for an ideal radius rho (pixels, after
+the affine), a ray with origin (r_o, z_o) and direction (d_r, d_z) in the half-plane of the
+pixel's azimuth. Everything else (affine, unproject, project, zenith map, IFOV, the root
+finder and the implicit-function Jacobian) is written here once.
+
+project solves, for a point at radius r and height Z,
+
+    g(rho) = (r - r_o(rho)) d_z(rho) - (Z - z_o(rho)) d_r(rho) = 0
+
+(SPEC 2.2; the cross product of the ray direction with origin->point), first crossing on
+[0, rho_max] with the point in front of the origin.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import LensModel, newton_increasing
+from .errors import LensFileError
+from .ops import NUMPY
+
+_SCAN_NODES = 4097      # dense scan of the zenith map when a lens is built
+_TABLE_NODES = 1025     # inverse table: first guess of project's root
+_NEAR_SCAN = 257        # bracketing scan for points close to a moving pupil
+
+
+class RadialModel(LensModel):
+    n_radial: int = 0       # number of radial parameters after cx, cy, c, d, e
+
+    def __init__(self, image_size, center, affine, max_zenith_deg, name="", fit=None, check=True):
+        super().__init__(image_size, max_zenith_deg, name, fit)
+        self.center = np.array(center, dtype=np.float64).reshape(2)
+        self.affine = np.array(affine, dtype=np.float64).reshape(3)
+        c, d, e = self.affine
+        self._det = c - d * e
+        if not np.isfinite(self._det) or self._det <= 0:
+            raise LensFileError(f"affine [c, d, e] = {self.affine.tolist()} is singular or mirrored (c - d*e = {self._det:.6g})")
+
+    # --- the meridional ray family: subclasses ---------------------------------------------
+    def meridian(self, rho, ops=NUMPY):
+        """(r_o, z_o, d_r, d_z) at ideal radius rho; d = (d_r, d_z) need not be unit."""
+        raise NotImplementedError
+
+    def meridian_d(self, rho):
+        """numpy only: (r_o, z_o, d_r, d_z) and their derivatives in rho (8 arrays)."""
+        raise NotImplementedError
+
+    # --- set-up: valid range and inverse table ----------------------------------------------
+    def _finish(self, check: bool):
+        """Find rho_max (Z = max_zenith on the increasing branch) and build the inverse table."""
+        zmax = np.radians(self.max_zenith_deg)
+        w, h = self.image_size
+        rho_hi = 2.0 * np.hypot(w, h)
+        rho = np.linspace(0.0, rho_hi, _SCAN_NODES)
+        ro, zo, dr, dz, ro1, zo1, dr1, dz1 = self.meridian_d(rho)
+        zen = np.arctan2(dr, dz)
+        slope = (dr1 * dz - dz1 * dr)  # sign of dZ/drho
+        reach = np.nonzero(zen >= zmax)[0]
+        bad = np.nonzero(~(slope > 0) | ~np.isfinite(zen))[0]
+        k_end = reach[0] if reach.size else len(rho)
+        problem = None
+        if bad.size and bad[0] < k_end:
+            k = bad[0]
+            problem = (f"zenith map not monotonic: Z(rho) stops increasing at rho = {rho[k]:.1f} px "
+                       f"(Z = {np.degrees(zen[k]):.2f} deg), before max_zenith_deg = {self.max_zenith_deg:g}")
+            k_end = max(int(k), 1)
+            hi_val = rho[k_end]
+        elif not reach.size:
+            problem = (f"zenith map never reaches max_zenith_deg = {self.max_zenith_deg:g} "
+                       f"(Z = {np.degrees(zen[-1]):.2f} deg at rho = {rho_hi:.0f} px)")
+            hi_val = rho_hi
+        else:
+            # bisection on Z(rho) - zmax inside the last scan cell
+            a, b = rho[k_end - 1], rho[k_end]
+            for _ in range(60):
+                m = 0.5 * (a + b)
+                _, _, mr, mz = self.meridian(np.array(m))
+                if np.arctan2(mr, mz) >= zmax:
+                    b = m
+                else:
+                    a = m
+            hi_val = a
+        if problem and check:
+            raise LensFileError(problem)
+        self.problem = problem
+        self.rho_max = float(hi_val)
+        t = np.linspace(0.0, self.rho_max, _TABLE_NODES)
+        ro, zo, dr, dz = self.meridian(t)
+        self._tab_rho = t
+        self._tab_zen = np.maximum.accumulate(np.arctan2(dr, dz))
+        self._origin0 = (float(ro[0]), float(zo[0]))
+        self._pupil_extent = float(np.max(np.hypot(ro - ro[0], zo - zo[0])))
+
+    # --- zenith map and IFOV ----------------------------------------------------------------
+    def zenith(self, rho) -> np.ndarray:
+        """Zenith angle (deg) of the ray at ideal radius rho (px)."""
+        _, _, dr, dz = self.meridian(np.asarray(rho, dtype=np.float64))
+        return np.degrees(np.arctan2(dr, dz))
+
+    def ifov(self, rho) -> np.ndarray:
+        """Instantaneous field of view dZ/drho (deg/px) at ideal radius rho."""
+        _, _, dr, dz, _, _, dr1, dz1 = self.meridian_d(np.asarray(rho, dtype=np.float64))
+        return np.degrees((dr1 * dz - dz1 * dr) / (dr * dr + dz * dz))
+
+    # --- affine -----------------------------------------------------------------------------
+    def to_ideal(self, u, v):
+        c, d, e = self.affine
+        du, dv = u - self.center[0], v - self.center[1]
+        inv = 1.0 / self._det
+        return (c * du - e * dv) * inv, (dv - d * du) * inv
+
+    def from_ideal(self, x, y):
+        c, d, e = self.affine
+        return self.center[0] + x + e * y, self.center[1] + d * x + c * y
+
+    # --- unproject: written once for numpy and Dr.Jit ---------------------------------------
+    def unproject_components(self, u, v, ops=NUMPY):
+        c, d, e = (float(a) for a in self.affine)
+        inv = 1.0 / float(self._det)
+        du = u - float(self.center[0])
+        dv = v - float(self.center[1])
+        x = (c * du - e * dv) * inv
+        y = (dv - d * du) * inv
+        rho = ops.sqrt(x * x + y * y)
+        ro, zo, dr, dz = self.meridian(rho, ops)
+        cphi = ops.safe_div(x, rho)
+        sphi = ops.safe_div(y, rho)
+        inv_n = 1.0 / ops.sqrt(dr * dr + dz * dz)
+        dxy = dr * inv_n
+        return (ro * cphi, ro * sphi, zo, dxy * cphi, dxy * sphi, dz * inv_n, rho <= self.rho_max)
+
+    # --- project ----------------------------------------------------------------------------
+    def _g(self, rho, r, z):
+        ro, zo, dr, dz, ro1, zo1, dr1, dz1 = self.meridian_d(rho)
+        g = (r - ro) * dz - (z - zo) * dr
+        g1 = -ro1 * dz + (r - ro) * dz1 + zo1 * dr - (z - zo) * dr1
+        return g, g1
+
+    def _solve_rho(self, r, z):
+        """Root of g for flat arrays r >= 0, z. Returns (rho, valid)."""
+        n = r.size
+        lo = np.zeros(n)
+        hi = np.full(n, self.rho_max)
+        r0, z0 = self._origin0
+        theta = np.arctan2(r - r0, z - z0)
+        rho0 = np.interp(theta, self._tab_zen, self._tab_rho)
+        g_hi, _ = self._g(hi, r, z)
+        valid = g_hi < 0             # beyond the image circle otherwise (g(0) >= 0 always)
+        ext = self._pupil_extent
+        if ext > 0:
+            near = np.hypot(r - r0, z - z0) < 20.0 * ext
+            if near.any():
+                idx = np.nonzero(near)[0]
+                lo_n, hi_n, ok_n = self._bracket_near(r[idx], z[idx])
+                lo[idx], hi[idx], valid[idx] = lo_n, hi_n, ok_n
+                rho0[idx] = 0.5 * (lo_n + hi_n)
+        tol = 1e-13 * max(1.0, self.rho_max)
+
+        def fun(x, idx):
+            g, g1 = self._g(x, r[idx], z[idx])
+            return -g, -g1
+
+        rho, conv = newton_increasing(fun, rho0, lo, hi, tol)
+        ro, zo, dr, dz = self.meridian(rho)
+        front = (r - ro) * dr + (z - zo) * dz > 0
+        return rho, valid & conv & front
+
+    def _bracket_near(self, r, z):
+        """First sign change of g on a dense grid, for points near a moving pupil."""
+        nodes = np.linspace(0.0, self.rho_max, _NEAR_SCAN)
+        ro, zo, dr, dz = self.meridian(nodes)
+        g = (r[:, None] - ro) * dz - (z[:, None] - zo) * dr
+        front = (r[:, None] - ro) * dr + (z[:, None] - zo) * dz > 0
+        cross = (g[:, :-1] > 0) & (g[:, 1:] <= 0) & (front[:, :-1] | front[:, 1:])
+        hit = cross.any(axis=1)
+        k = np.argmax(cross, axis=1)
+        lo = nodes[k]
+        hi = np.where(hit, nodes[k + 1], self.rho_max)
+        on_axis = (g[:, 0] == 0) & front[:, 0]
+        lo = np.where(on_axis, 0.0, lo)
+        hi = np.where(on_axis, 0.0, hi)
+        return lo, hi, hit | on_axis
+
+    def project(self, p, jac=False):
+        p = np.asarray(p, dtype=np.float64)
+        if p.shape[-1:] != (3,):
+            raise ValueError(f"project expects (..., 3) points, got shape {p.shape}")
+        shape = p.shape[:-1]
+        X, Y, Z = (p[..., i].ravel() for i in range(3))
+        r = np.hypot(X, Y)
+        fin = np.isfinite(X) & np.isfinite(Y) & np.isfinite(Z)
+        r = np.where(fin, r, 0.0)
+        Zs = np.where(fin, Z, 1.0)
+        rho, valid = self._solve_rho(r, Zs)
+        valid &= fin
+        pos = r > 0
+        rs = np.where(pos, r, 1.0)
+        cphi = np.where(pos, X / rs, 0.0)
+        sphi = np.where(pos, Y / rs, 0.0)
+        x, y = rho * cphi, rho * sphi
+        u, v = self.from_ideal(x, y)
+        q = np.stack([u, v], axis=-1)
+        q[~valid] = np.nan
+        q = q.reshape(shape + (2,))
+        valid = valid.reshape(shape)
+        if not jac:
+            return q, valid
+        J_p, J_t = self._jacobians(X, Y, Zs, r, rho, cphi, sphi, x, y)
+        J_p[~valid.ravel()] = np.nan
+        J_t[~valid.ravel()] = np.nan
+        return q, valid, J_p.reshape(shape + (2, 3)), J_t.reshape(shape + (2, len(self.param_names)))
+
+    def dg_dradial(self, rho, r, z):
+        """(n, n_radial) partial derivatives of g in the radial parameters."""
+        raise NotImplementedError
+
+    def _jacobians(self, X, Y, Z, r, rho, cphi, sphi, x, y):
+        n = X.size
+        c, d, e = self.affine
+        ro, zo, dr, dz = self.meridian(rho)
+        _, g1 = self._g(rho, r, Z)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_g1 = 1.0 / g1
+        # d rho / d(r, Z): implicit function theorem on g(rho; r, Z, params) = 0
+        drho_dr = -dz * inv_g1
+        drho_dZ = dr * inv_g1
+        pos = r > 0
+        rs = np.where(pos, r, 1.0)
+        s = np.where(pos, rho / rs, 0.0)  # rho / r
+        # on the axis: rho ~ s0 * r with s0 = d rho / d r
+        s = np.where(pos, s, drho_dr)
+        dx = np.empty((n, 3))
+        dy = np.empty((n, 3))
+        # x = rho cos(phi): d x = cos(phi) d rho + rho d cos(phi)
+        dx[:, 0] = cphi * drho_dr * cphi + s * sphi * sphi
+        dx[:, 1] = cphi * drho_dr * sphi - s * cphi * sphi
+        dx[:, 2] = cphi * drho_dZ
+        dy[:, 0] = sphi * drho_dr * cphi - s * cphi * sphi
+        dy[:, 1] = sphi * drho_dr * sphi + s * cphi * cphi
+        dy[:, 2] = sphi * drho_dZ
+        axis = ~pos
+        if axis.any():
+            dx[axis] = np.stack([s[axis], 0 * s[axis], 0 * s[axis]], -1)
+            dy[axis] = np.stack([0 * s[axis], s[axis], 0 * s[axis]], -1)
+        J_p = np.empty((n, 2, 3))
+        J_p[:, 0] = dx + e * dy
+        J_p[:, 1] = d * dx + c * dy
+        P = len(self.param_names)
+        J_t = np.zeros((n, 2, P))
+        J_t[:, 0, 0] = 1.0
+        J_t[:, 1, 1] = 1.0
+        J_t[:, 1, 2] = y          # dv/dc
+        J_t[:, 1, 3] = x          # dv/dd
+        J_t[:, 0, 4] = y          # du/de
+        drho_dt = -self.dg_dradial(rho, r, Z) * inv_g1[:, None]
+        dxt = cphi[:, None] * drho_dt
+        dyt = sphi[:, None] * drho_dt
+        J_t[:, 0, 5:] = dxt + e * dyt
+        J_t[:, 1, 5:] = d * dxt + c * dyt
+        return J_p, J_t

@@ -1,0 +1,1 @@
+"""hhcal reports."""
