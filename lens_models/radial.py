@@ -21,8 +21,12 @@ from .errors import LensFileError
 from .ops import NUMPY
 
 _SCAN_NODES = 4097      # dense scan of the zenith map when a lens is built
-_TABLE_NODES = 1025     # inverse table: first guess of project's root
+_TABLE_NODES = 1025     # zenith table over [0, rho_max]
+_INV_NODES = 4097       # inverse table rho(theta), uniform in theta: project's first guess
 _NEAR_SCAN = 257        # bracketing scan for points close to a moving pupil
+_FIXED_POINT = 2        # pupil-origin updates of the first guess (non-central lenses)
+_NEWTON_FAST = 3        # unguarded Newton steps of the fast path (quadratic from ~1e-3 px)
+_CHUNK = 32768          # project solves in chunks that stay in cache (2x faster at 1e6 points)
 
 
 class RadialModel(LensModel):
@@ -90,7 +94,36 @@ class RadialModel(LensModel):
         self._tab_rho = t
         self._tab_zen = np.maximum.accumulate(np.arctan2(dr, dz))
         self._origin0 = (float(ro[0]), float(zo[0]))
-        self._pupil_extent = float(np.max(np.hypot(ro - ro[0], zo - zo[0])))
+        shift = np.hypot(ro - ro[0], zo - zo[0])
+        self._pupil_extent = float(np.max(shift))
+        self._theta_max = float(self._tab_zen[-1])
+        theta = np.linspace(0.0, self._theta_max, _INV_NODES)
+        self._inv_rho = np.interp(theta, self._tab_zen, t)
+        self._inv_scale = (_INV_NODES - 1) / self._theta_max if self._theta_max > 0 else 0.0
+        self._near_radius = self._caustic_radius(t, shift) if self._pupil_extent > 0 else 0.0
+
+    def _caustic_radius(self, t, shift):
+        """Twice the largest distance from the axial origin to the caustic of the ray family.
+
+        Along the ray at rho, g has a double root (two rays through one point) at the distance
+        s_c = |O'(rho) x d^| / Z'(rho) from its origin. Outside a disc that contains every
+        caustic point, every point of the field lies on exactly one ray of [0, rho_max], so
+        project needs no bracketing scan there.
+        """
+        ro, zo, dr, dz, ro1, zo1, dr1, dz1 = self.meridian_d(t)
+        n2 = dr * dr + dz * dz
+        perp = np.abs(ro1 * dz - zo1 * dr) / np.sqrt(n2)
+        dzen = (dr1 * dz - dz1 * dr) / n2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_c = np.where(perp > 0, perp / dzen, 0.0)
+        return float(2.0 * np.max(shift + s_c))
+
+    def _rho_of_theta(self, theta):
+        """Inverse zenith map by linear interpolation in a uniform-theta table (first guess)."""
+        s = np.clip(theta * self._inv_scale, 0.0, _INV_NODES - 1.0)
+        i = np.minimum(s.astype(np.intp), _INV_NODES - 2)
+        lo = self._inv_rho[i]
+        return lo + (s - i) * (self._inv_rho[i + 1] - lo)
 
     # --- zenith map and IFOV ----------------------------------------------------------------
     def zenith(self, rho) -> np.ndarray:
@@ -138,18 +171,46 @@ class RadialModel(LensModel):
         return g, g1
 
     def _solve_rho(self, r, z):
-        """Root of g for flat arrays r >= 0, z. Returns (rho, valid)."""
+        """Root of g for flat arrays r >= 0, z. Returns (rho, valid).
+
+        Fast path for every point: a table guess (moved to the pupil origin it implies), a few
+        plain Newton steps, accepted where the last step is below 1e-6 px, the root lies on
+        [0, rho_max], g crosses downwards, the point is in front and outside the caustic disc
+        (so the root is the only one). The rest, a small minority, take the guarded path.
+        """
+        r0, z0 = self._origin0
+        rho = self._rho_of_theta(np.arctan2(r - r0, z - z0))
+        for _ in range(_FIXED_POINT if self._near_radius > 0 else 0):
+            ro, zo, _, _ = self.meridian(rho)
+            rho = self._rho_of_theta(np.arctan2(r - ro, z - zo))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            for _ in range(_NEWTON_FAST - 1):
+                g, g1 = self._g(rho, r, z)
+                rho = rho - g / g1
+            g, g1 = self._g(rho, r, z)
+            step = g / g1
+            rho = rho - step
+            ro, zo, dr, dz = self.meridian(rho)
+            ok = ((np.abs(step) <= 1e-6) & (rho >= 0.0) & (rho <= self.rho_max) & (g1 < 0)
+                  & ((r - ro) * dr + (z - zo) * dz > 0))
+        if self._near_radius > 0:
+            ok &= np.hypot(r - r0, z - z0) > self._near_radius
+        rest = np.nonzero(~ok)[0]
+        if rest.size:
+            rho[rest], ok[rest] = self._solve_rho_guarded(r[rest], z[rest])
+        return rho, ok
+
+    def _solve_rho_guarded(self, r, z):
+        """Safeguarded Newton on a bracket: [0, rho_max], or the first crossing near the pupil."""
         n = r.size
         lo = np.zeros(n)
         hi = np.full(n, self.rho_max)
         r0, z0 = self._origin0
-        theta = np.arctan2(r - r0, z - z0)
-        rho0 = np.interp(theta, self._tab_zen, self._tab_rho)
+        rho0 = self._rho_of_theta(np.arctan2(r - r0, z - z0))
         g_hi, _ = self._g(hi, r, z)
         valid = g_hi < 0             # beyond the image circle otherwise (g(0) >= 0 always)
-        ext = self._pupil_extent
-        if ext > 0:
-            near = np.hypot(r - r0, z - z0) < 20.0 * ext
+        if self._near_radius > 0:
+            near = np.hypot(r - r0, z - z0) <= self._near_radius
             if near.any():
                 idx = np.nonzero(near)[0]
                 lo_n, hi_n, ok_n = self._bracket_near(r[idx], z[idx])
@@ -192,7 +253,10 @@ class RadialModel(LensModel):
         fin = np.isfinite(X) & np.isfinite(Y) & np.isfinite(Z)
         r = np.where(fin, r, 0.0)
         Zs = np.where(fin, Z, 1.0)
-        rho, valid = self._solve_rho(r, Zs)
+        rho = np.empty_like(r)
+        valid = np.empty(r.shape, dtype=bool)
+        for i in range(0, r.size, _CHUNK):
+            rho[i:i + _CHUNK], valid[i:i + _CHUNK] = self._solve_rho(r[i:i + _CHUNK], Zs[i:i + _CHUNK])
         valid &= fin
         pos = r > 0
         rs = np.where(pos, r, 1.0)

@@ -43,6 +43,20 @@ def test_unproject_then_project_returns_pixel(name, rng):
         assert np.max(np.abs(q2 - q)) < 1e-7
 
 
+@pytest.mark.parametrize("name", ["ocam", "ame", "raytable"])
+def test_project_fast_path_equals_guarded_solver(name, rng):
+    """The fast root finder (table guess + plain Newton) gives the guarded solver's root."""
+    m = example_lens(name)
+    p = np.concatenate([points_in_view(m, 3000, rng, dist=(5.0, 20000.0)),
+                        rng.normal(size=(1000, 3)) * 3000.0])     # also behind / outside the circle
+    r, z = np.hypot(p[:, 0], p[:, 1]), p[:, 2]
+    rho_f, ok_f = m._solve_rho(r, z)
+    rho_g, ok_g = m._solve_rho_guarded(r, z)
+    assert np.array_equal(ok_f, ok_g)
+    assert 0.3 < ok_f.mean() < 1.0
+    assert np.max(np.abs(rho_f[ok_f] - rho_g[ok_f])) < 1e-8
+
+
 @pytest.mark.parametrize("name", MODELS)
 def test_invalid_inputs_flagged_never_garbage(name):
     m = example_lens(name)
