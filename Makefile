@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 STAMP := .venv/.hhcal-installed
 
-.PHONY: setup test synth-bench bench-models bench-render bench-calib ablation clean
+.PHONY: setup test synth-bench bench-models bench-render bench-detect bench-calib ablation clean
 
 setup: $(STAMP)
 
@@ -27,6 +27,9 @@ bench-models: $(STAMP)
 
 bench-render: $(STAMP)
 	$(PY) -m harness.bench_render
+
+bench-detect: $(STAMP)
+	$(PY) -m harness.bench_detect
 
 bench-calib: $(STAMP)
 	$(PY) -m harness.bench_calib
