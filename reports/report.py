@@ -1,0 +1,448 @@
+"""The synthetic-bench report: summary.json, a Table-1-like table and report.md on one page.
+
+    write_report(out_dir, truth=L, results={"ocam": "ocam.toml", "ame": "ame.toml"},
+                 held_out=corners_df, timings={...}, versions={...}) -> summary dict
+
+A result is a calibration result file (read by calib.read_result) or an already loaded
+(lens, poses, residuals) triple. Every number in report.md comes from summary.json, and
+the interpretation sentences are generated from those numbers.
+
+Table 1 follows the paper (Simioni et al. 2024, Table 1 and Sec. 4.2): "Average [px]" is
+the mean residual norm mean(|d|) (OCamCalib's average reprojection error), "SD x" and
+"SD y" are the sample standard deviations of the x (u, column) and y (v, row) residual
+components. Both RMS conventions of SPEC 7 are given beside them, named.
+
+Pupil observability (issue 8). The verdict uses the nested-model test of the calibrator
+(AME against AME without the pupil shift) when the result carries one, else a Wald test on
+c2 (p = erfc(|c2 / std(c2)| / sqrt 2)), and these thresholds (PupilThresholds):
+- "measured": the no-pupil model is rejected (p < alpha = 0.01) and std(c2) / |c2| <= 0.25;
+- "poorly_constrained": rejected, but std(c2) / |c2| > 0.25;
+- "central": not rejected, and the 3-sigma bound on the radial pupil shift at the edge of the
+  field, 3 std(c2) t_edge^2, is <= 1 mm: the data would have shown a shift that large;
+- "not_constrained": not rejected, and that bound is above 1 mm: the data cannot tell.
+"""
+from __future__ import annotations
+
+import math
+import platform
+from dataclasses import asdict, dataclass
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import plots
+from .compare import (DEFAULT_BIN_DEG, DEFAULT_GRID, CompareError, compare, fit_std, load_result, pupil_curves,
+                      radial_curves, resolve_truth, write_csv, write_json, write_tables)
+import lens_models as lm
+
+REPORT_FILES = ("summary.json", "report.md", "table1.csv", "table1.md")
+
+
+# --- pupil observability -------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PupilThresholds:
+    alpha: float = 0.01          # significance level of the "no pupil" test
+    max_rel_std: float = 0.25    # std(c2) / |c2| above which a detected shift is poorly constrained
+    min_shift_mm: float = 1.0    # 3-sigma edge bound below which "no shift" is a positive finding
+
+
+def _first(d: dict, *keys):
+    for k in keys:
+        if k in d and d[k] is not None:
+            return d[k]
+    return None
+
+
+def nested_test(lens) -> dict | None:
+    """The calibrator's nested-model test (AME vs AME without pupil) from lens.fit, if present."""
+    fit = getattr(lens, "fit", None) or {}
+    for key in ("pupil", "nested", "nested_test"):
+        sub = fit.get(key)
+        if isinstance(sub, dict) and _first(sub, "p_value", "pvalue") is not None:
+            return {"test": _first(sub, "test", "name") or key,
+                    "statistic": _first(sub, "statistic", "f_stat", "lr_stat", "chi2"),
+                    "p_value": float(_first(sub, "p_value", "pvalue")),
+                    "rms_no_pupil": _first(sub, "rms_no_pupil", "rms_coord_no_pupil", "rms_without_pupil"),
+                    "source": "calibrator"}
+    return None
+
+
+def pupil_verdict(c2: float, std_c2: float, p_value: float, std_edge_mm: float,
+                  th: PupilThresholds = PupilThresholds()) -> str:
+    """One of measured / poorly_constrained / central / not_constrained (see the module doc)."""
+    rel = std_c2 / abs(c2) if c2 != 0 else math.inf
+    if not np.isfinite(std_c2):
+        return "not_constrained"
+    if p_value < th.alpha:
+        return "measured" if rel <= th.max_rel_std else "poorly_constrained"
+    return "central" if 3.0 * std_edge_mm <= th.min_shift_mm else "not_constrained"
+
+
+def pupil_observability(lens, truth=None, th: PupilThresholds = PupilThresholds()) -> dict | None:
+    """Pupil figures of an AME result, the test used, the verdict and its sentence."""
+    if getattr(lens, "rho_s", None) is None:
+        return None
+    std = fit_std(lens)
+    s_c2, s_b2 = float(std.get("c2", np.nan)), float(std.get("b2", np.nan))
+    t2 = max(lens.rho_max - lens.rho_s, 0.0) ** 2
+    test = nested_test(lens)
+    if test is None:
+        z = abs(lens.c2) / s_c2 if s_c2 > 0 else 0.0
+        test = {"test": "wald_c2", "statistic": z, "p_value": math.erfc(z / math.sqrt(2)), "rms_no_pupil": None,
+                "source": "compare (Wald test on c2: no nested-model test in the result)"}
+    out = {"c2": lens.c2, "std_c2": s_c2, "b2": lens.b2, "std_b2": s_b2,
+           "rel_std_c2": s_c2 / abs(lens.c2) if lens.c2 != 0 else math.inf,
+           "rho_s_px": lens.rho_s, "edge_rho_px": lens.rho_max,
+           "r_o_edge_mm": lens.c2 * t2, "std_r_o_edge_mm": s_c2 * t2,
+           "z_o_edge_mm": lens.b2 * t2, "std_z_o_edge_mm": s_b2 * t2,
+           **{f"test_{k}": v for k, v in test.items()}, "thresholds": asdict(th)}
+    fit = getattr(lens, "fit", None) or {}
+    corr = _first(fit.get("pupil", {}) if isinstance(fit.get("pupil"), dict) else {}, "correlations", "corr")
+    if corr is not None:
+        out["correlations"] = corr
+    if truth is not None and hasattr(truth, "meridian"):
+        r_edge = float(truth.meridian(np.array([min(lens.rho_max, truth.rho_max)]))[0][0])
+        out["truth_r_o_edge_mm"] = r_edge
+        if getattr(truth, "c2", None) is not None:
+            out["truth_c2"], out["truth_b2"] = truth.c2, truth.b2
+            out["z_c2"] = (lens.c2 - truth.c2) / s_c2 if s_c2 > 0 else math.nan
+            out["z_b2"] = (lens.b2 - truth.b2) / s_b2 if s_b2 > 0 else math.nan
+    out["verdict"] = pupil_verdict(lens.c2, s_c2, test["p_value"], out["std_r_o_edge_mm"], th)
+    out["verdict_text"] = verdict_text(out)
+    return out
+
+
+def verdict_text(p: dict) -> str:
+    c2 = f"c2 = {p['c2']:.4g} +- {p['std_c2']:.2g} mm/px^2"
+    edge = f"r_o at the edge = {p['r_o_edge_mm']:.3g} +- {p['std_r_o_edge_mm']:.2g} mm"
+    test = f"{p['test_test']} p = {p['test_p_value']:.3g}"
+    th = p["thresholds"]
+    v = p["verdict"]
+    if v == "measured":
+        return f"pupil shift measured: {c2} ({edge}; no-pupil model rejected, {test})"
+    if v == "poorly_constrained":
+        return (f"pupil shift detected but poorly constrained: {c2} ({100 * p['rel_std_c2']:.0f}% relative std; "
+                f"{test}): use boards at more distances")
+    if v == "central":
+        return (f"no pupil shift detected ({test}); the data bound it: |r_o| at the edge < "
+                f"{3 * p['std_r_o_edge_mm']:.2g} mm (3 sigma), consistent with a central lens")
+    return (f"pupil shift not constrained by this data set: use boards at more distances ({c2}, {test}; "
+            f"3-sigma edge bound {3 * p['std_r_o_edge_mm']:.2g} mm > {th['min_shift_mm']:g} mm)")
+
+
+# --- inputs ------------------------------------------------------------------------------------
+
+def _as_result(r):
+    """(lens, poses, residuals) from a result path or an already loaded triple."""
+    if isinstance(r, (str, Path)):
+        return load_result(r)
+    if isinstance(r, (tuple, list)) and len(r) == 3:
+        return tuple(r)
+    raise CompareError(f"a result must be a result file or a (lens, poses, residuals) triple, got {type(r).__name__}")
+
+
+def _held_out_for(held_out, label):
+    if held_out is None:
+        return None
+    if isinstance(held_out, dict):
+        held_out = held_out.get(label)
+    if isinstance(held_out, (str, Path)):
+        from calib.tables import read_corners
+
+        return read_corners(held_out)
+    return held_out
+
+
+def _common_split(lenses, truth) -> float | None:
+    """One NF/HF boundary for every model: the first AME result's rho_s, else the truth's."""
+    for m in list(lenses) + [truth]:
+        if getattr(m, "rho_s", None) is not None:
+            return float(m.zenith(m.rho_s))
+    return None
+
+
+def default_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("hhcal", "numpy", "scipy", "pandas", "matplotlib", "mitsuba", "opencv-python-headless"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+# --- tables --------------------------------------------------------------------------------------
+
+def table1(comparisons: dict, ame_label: str | None) -> pd.DataFrame:
+    """The paper's Table 1: AME parameters beside truth (with std), residual statistics per model.
+
+    Rows of kind "param" (AME recovered, std, truth, z) then rows of kind "residual" with one
+    column per model: mean residual norm, SD x, SD y, RMS per coordinate, RMS per point, n.
+    """
+    rows = []
+    if ame_label is not None:
+        c = comparisons[ame_label]
+        std = fit_std(c.lens)
+        truth_vals = c.truth.param_dict() if c.params is not None else {}
+        for name, val in c.lens.param_dict().items():
+            s = float(std[name]) if name in std else np.nan
+            tv = truth_vals.get(name, np.nan)
+            rows.append({"kind": "param", "name": name, "truth": tv, "ame": val, "std": s,
+                         "z": (val - tv) / s if s > 0 and np.isfinite(tv) else np.nan})
+    stats = {k: c.stats for k, c in comparisons.items() if c.stats}
+    names = [("mean_norm", "Average |d| [px]"), ("sd_x", "SD x (du) [px]"), ("sd_y", "SD y (dv) [px]"),
+             ("rms_coord", "RMS per coordinate [px]"), ("rms_point", "RMS per point [px]"), ("n", "corners")]
+    for key, title in names:
+        rows.append({"kind": "residual", "name": title, "key": key, **{k: s[key] for k, s in stats.items()}})
+    return pd.DataFrame(rows)
+
+
+def _fmt(x, spec="{:.4g}") -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "-"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    if isinstance(x, (float, np.floating)):
+        return spec.format(float(x))
+    return str(x)
+
+
+def markdown_table(df: pd.DataFrame, cols=None, headers=None) -> str:
+    cols = list(cols or df.columns)
+    cell = lambda x: str(x).replace("|", "\\|")  # noqa: E731  (a literal | would split the cell)
+    lines = ["| " + " | ".join(cell(h) for h in (headers or cols)) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for _, r in df.iterrows():
+        lines.append("| " + " | ".join(cell(_fmt(r.get(c))) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def table1_markdown(t1: pd.DataFrame, labels) -> str:
+    p = t1[t1.kind == "param"]
+    r = t1[t1.kind == "residual"]
+    parts = []
+    if len(p):
+        parts.append(markdown_table(p, ["name", "truth", "ame", "std", "z"],
+                                    ["parameter", "truth", "AME recovered", "std", "z = (AME - truth) / std"]))
+    parts.append(markdown_table(r, ["name"] + [lb for lb in labels if lb in r.columns],
+                                ["statistic"] + [lb for lb in labels if lb in r.columns]))
+    return "\n\n".join(parts)
+
+
+# --- summary and interpretation --------------------------------------------------------------------
+
+def _role_labels(comparisons: dict):
+    central = next((k for k, c in comparisons.items() if c.lens.model_name != "ame" and getattr(c.lens, "central", True)),
+                   None)
+    ame = next((k for k, c in comparisons.items() if c.lens.model_name == "ame"), None)
+    return central, ame
+
+
+def _ray_summary(c, split_deg) -> dict:
+    s = c.ray.summary()
+    px = c.ray.pixels
+    if split_deg is not None:
+        for region, m in (("nf", px.zenith_deg < split_deg), ("hf", px.zenith_deg >= split_deg)):
+            s[f"angle_{region}_max_deg"] = float(px.angle_deg[m].max()) if m.any() else math.nan
+            s[f"angle_{region}_p95_deg"] = float(px.angle_deg[m].quantile(0.95)) if m.any() else math.nan
+    return s
+
+
+def build_summary(comparisons: dict, truth, split_deg, pupil, timings, versions) -> dict:
+    central, ame = _role_labels(comparisons)
+    stat = lambda lb, k: comparisons[lb].stats.get(k, math.nan) if lb and comparisons[lb].stats else math.nan  # noqa: E731
+    s = {"truth": {"name": truth.name, "model": truth.model_name, "image_size": list(truth.image_size),
+                   "central": bool(getattr(truth, "central", True))},
+         "models": {k: c.lens.model_name for k, c in comparisons.items()},
+         "central_label": central, "ame_label": ame,
+         "rms_convention": "rms_central / rms_ame: per coordinate, sqrt(mean(du^2 + dv^2) / 2) px; "
+                           "rms_point_*: per point, sqrt(mean(du^2 + dv^2)) px",
+         "rms_central": stat(central, "rms_coord"), "rms_ame": stat(ame, "rms_coord"),
+         "rms_point_central": stat(central, "rms_point"), "rms_point_ame": stat(ame, "rms_point")}
+    rc, ra = s["rms_central"], s["rms_ame"]
+    s["improvement_percent"] = 100.0 * (rc - ra) / rc if np.isfinite(rc) and np.isfinite(ra) and rc > 0 else math.nan
+    s["split_zenith_deg"] = split_deg
+    s["regions"] = {k: c.region_dict() for k, c in comparisons.items() if c.regions is not None}
+    s["table1"] = {k: {m: c.stats[m] for m in ("mean_norm", "sd_x", "sd_y", "rms_coord", "rms_point", "n")}
+                   for k, c in comparisons.items() if c.stats}
+    s["ray_error"] = {k: _ray_summary(c, split_deg) for k, c in comparisons.items()}
+    s["held_out"] = {k: c.held_out for k, c in comparisons.items() if c.held_out is not None}
+    s["params"] = {k: c.summary()["params"] for k, c in comparisons.items() if c.params is not None}
+    s["fit"] = {k: {kk: v for kk, v in (c.lens.fit or {}).items() if not isinstance(v, dict)}
+                for k, c in comparisons.items() if getattr(c.lens, "fit", None)}
+    s["pupil"] = pupil
+    s["timings"] = dict(timings or {})
+    s["versions"] = dict(versions) if versions else default_versions()
+    s["interpretation"] = interpret(s)
+    return s
+
+
+def interpret(s: dict) -> list[str]:
+    """Short sentences generated from the summary numbers."""
+    out = []
+    central, ame = s["central_label"], s["ame_label"]
+    if central and ame and np.isfinite(s["improvement_percent"]):
+        pct = s["improvement_percent"]
+        verb = "lowers" if pct >= 0 else "raises"
+        out.append(f"AME {verb} the residual RMS by {abs(pct):.1f}% against the central model {central} "
+                   f"({s['rms_central']:.4g} -> {s['rms_ame']:.4g} px per coordinate).")
+    split = s["split_zenith_deg"]
+    if split is not None and central and ame and central in s["regions"] and ame in s["regions"]:
+        rc, ra = s["regions"][central], s["regions"][ame]
+        out.append(f"Beyond the NF/HF boundary (zenith >= {split:.1f} deg) the RMS is {rc['HF']['rms_coord']:.4g} px "
+                   f"({central}) vs {ra['HF']['rms_coord']:.4g} px (AME); inside it {rc['NF']['rms_coord']:.4g} vs "
+                   f"{ra['NF']['rms_coord']:.4g} px.")
+    for k, r in s["ray_error"].items():
+        if split is not None and np.isfinite(r.get("angle_hf_max_deg", math.nan)):
+            out.append(f"The {k} model's rays are off by up to {r['angle_hf_max_deg']:.3g} deg beyond {split:.1f} deg "
+                       f"zenith (up to {r['angle_nf_max_deg']:.3g} deg inside; p95 over the field "
+                       f"{r['angle_p95_deg']:.3g} deg); truth points at 1 m reproject within {r['reproj_1m_p95_px']:.3g} px "
+                       f"(p95), at 10 m within {r['reproj_10m_p95_px']:.3g} px.")
+        else:
+            out.append(f"The {k} model's rays are off by up to {r['angle_max_deg']:.3g} deg (p95 {r['angle_p95_deg']:.3g} deg); "
+                       f"truth points at 1 m reproject within {r['reproj_1m_p95_px']:.3g} px (p95).")
+    for k, h in s["held_out"].items():
+        out.append(f"On held-out poses (intrinsics fixed, poses re-fitted) {k} reprojects with "
+                   f"{h['rms_coord']:.4g} px RMS per coordinate over {h['n']} corners.")
+    for k, params in s["params"].items():
+        zs = {p: v["z"] for p, v in params.items() if v["z"] is not None and np.isfinite(v["z"])}
+        if zs:
+            worst = max(zs, key=lambda p: abs(zs[p]))
+            within = sum(abs(z) <= 3 for z in zs.values())
+            out.append(f"{k}: {within} of {len(zs)} parameters with a reported std lie within 3 std of truth "
+                       f"(largest |z| = {abs(zs[worst]):.2f}, {worst}).")
+    if s["pupil"]:
+        out.append(f"Pupil: {s['pupil']['verdict_text']}.")
+    return out
+
+
+# --- report.md ---------------------------------------------------------------------------------
+
+def _figures(comparisons: dict, out: Path, split_deg) -> dict:
+    """The combined figures (every model on the same axes); returns {caption: file name}."""
+    figs = {}
+    res = {k: c.residuals for k, c in comparisons.items() if c.residuals is not None}
+    any_c = next(iter(comparisons.values()))
+    if res:
+        plots.residuals_vs_zenith(res, out / "residuals_vs_zenith.png", split_deg)
+        figs["Residuals du, dv against zenith (paper Fig. 6a / 9a)"] = "residuals_vs_zenith.png"
+        plots.residuals_on_sensor(res, any_c.truth.image_size, out / "residuals_sensor.png")
+        figs["Residual size on the sensor plane (paper Fig. 6b / 9b)"] = "residuals_sensor.png"
+    curves = radial_curves({"truth": any_c.truth, **{k: c.lens for k, c in comparisons.items()}})
+    write_csv(curves, out / "radial_curves.csv")
+    plots.radial_curves(curves, out / "radial_curves.png")
+    figs["Zenith and IFOV against rho, truth beside the models (paper Fig. 8 / 11)"] = "radial_curves.png"
+    bins = {k: c.ray.bins for k, c in comparisons.items()}
+    plots.ray_error_vs_zenith(bins, out / "ray_error_vs_zenith.png", split_deg)
+    figs["Ray angular error against zenith, after frame alignment"] = "ray_error_vs_zenith.png"
+    plots.reprojection_error(bins, out / "reproj_error_vs_zenith.png", split_deg)
+    figs["Reprojection error of truth points at 1 m and 10 m"] = "reproj_error_vs_zenith.png"
+    for k, c in comparisons.items():
+        plots.error_map(c.ray, out / f"{k}_ray_error_map.png", title=f"{k}: ray angular error [deg]")
+        figs[f"{k}: ray angular error over the sensor"] = f"{k}_ray_error_map.png"
+    return figs
+
+
+def _ray_table(s: dict) -> str:
+    rows = []
+    for k, r in s["ray_error"].items():
+        rows.append({"model": k, **r})
+    df = pd.DataFrame(rows)
+    cols = ["model", "alignment", "angle_p50_deg", "angle_p95_deg", "angle_max_deg", "angle_hf_max_deg",
+            "reproj_1m_p95_px", "reproj_10m_p95_px", "ray_dist_p95_mm"]
+    cols = [c for c in cols if c in df.columns]
+    return markdown_table(df, cols, [c.replace("_", " ") for c in cols])
+
+
+def _region_table(s: dict) -> str:
+    rows = [{"model": k, "region": reg, **v} for k, regs in s["regions"].items() for reg, v in regs.items()]
+    if not rows:
+        return "(no residuals)"
+    return markdown_table(pd.DataFrame(rows), ["model", "region", "n", "rms_coord", "rms_point", "mean_norm"],
+                          ["model", "region", "corners", "RMS per coordinate [px]", "RMS per point [px]", "mean |d| [px]"])
+
+
+def _pupil_section(p: dict | None, has_fig: bool) -> list[str]:
+    if not p:
+        return ["No AME result: no pupil figures."]
+    lines = [f"**Verdict: {p['verdict_text']}**", ""]
+    rows = [("c2 [mm/px^2]", p["c2"], p["std_c2"], p.get("truth_c2"), p.get("z_c2")),
+            ("b2 [mm/px^2]", p["b2"], p["std_b2"], p.get("truth_b2"), p.get("z_b2")),
+            ("r_o at the edge [mm]", p["r_o_edge_mm"], p["std_r_o_edge_mm"], p.get("truth_r_o_edge_mm"), None),
+            ("z_o at the edge [mm]", p["z_o_edge_mm"], p["std_z_o_edge_mm"], None, None)]
+    df = pd.DataFrame(rows, columns=["quantity", "recovered", "std", "truth", "z"])
+    lines += [markdown_table(df), ""]
+    lines.append(f"Test for the pupil terms: {p['test_test']} (source: {p['test_source']}), statistic "
+                 f"{_fmt(p['test_statistic'])}, p = {_fmt(p['test_p_value'])}; thresholds: alpha = "
+                 f"{p['thresholds']['alpha']:g}, relative std of c2 <= {p['thresholds']['max_rel_std']:g}, "
+                 f"3-sigma edge bound <= {p['thresholds']['min_shift_mm']:g} mm for a 'central' finding.")
+    if p.get("test_rms_no_pupil") is not None:
+        lines.append(f"RMS without the pupil terms: {_fmt(p['test_rms_no_pupil'])} px.")
+    if has_fig:
+        lines += ["", "![pupil shift](pupil.png)"]
+    return lines
+
+
+def render_markdown(s: dict, t1_md: str, figs: dict, has_pupil_fig: bool) -> str:
+    t = s["truth"]
+    L = [f"# hhcal report: {', '.join(f'{k} ({v})' for k, v in s['models'].items())} against truth "
+         f"{t['name'] or t['model']} ({t['model']}, {t['image_size'][0]}x{t['image_size'][1]} px)", "",
+         "## What the numbers say", ""]
+    L += [f"- {x}" for x in s["interpretation"]]
+    L += ["", "## Table 1 (paper layout)", "",
+          "Average = mean residual norm; SD x, SD y = sample standard deviations of du (columns) and dv (rows); "
+          "RMS conventions as in SPEC 7.", "", t1_md, ""]
+    split = s["split_zenith_deg"]
+    L += ["## Residuals by region", "",
+          (f"NF: true zenith < {split:.2f} deg (the AME rho_s), HF beyond." if split is not None else ""), "",
+          _region_table(s), "", "## Ray error against truth", "",
+          "Angles after the best-fit frame alignment (rotation for central pairs, rigid otherwise); reprojection "
+          "of truth points at 1 m and 10 m along the true rays; ray distance from the true pupil point to the "
+          "recovered ray.", "", _ray_table(s), ""]
+    if s["held_out"]:
+        df = pd.DataFrame([{"model": k, **v} for k, v in s["held_out"].items()])
+        L += ["## Held-out poses", "", markdown_table(df, ["model", "n_poses", "n", "rms_coord", "rms_point"],
+                                                        ["model", "poses", "corners", "RMS per coordinate", "RMS per point"]), ""]
+    L += ["## Pupil observability", ""] + _pupil_section(s["pupil"], has_pupil_fig) + ["", "## Figures", ""]
+    for cap, f in figs.items():
+        L += [f"**{cap}**", "", f"![{cap}]({f})", ""]
+    L += ["## Timings and versions", ""]
+    L += [f"- {k}: {_fmt(v)} s" for k, v in s["timings"].items()] or ["- (no timings given)"]
+    L += [f"- {k} {v}" for k, v in s["versions"].items()]
+    return "\n".join(L) + "\n"
+
+
+def write_report(out_dir, *, truth, results: dict, held_out=None, timings=None, versions=None,
+                 grid: int = DEFAULT_GRID, bin_deg: float = DEFAULT_BIN_DEG, split_zenith_deg=None,
+                 thresholds: PupilThresholds = PupilThresholds(), progress=None) -> dict:
+    """Compare every result with the truth and write summary.json, table1, report.md, figures, CSVs."""
+    if not results:
+        raise CompareError("write_report needs at least one result")
+    truth = resolve_truth(truth)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    loaded = {k: _as_result(r) for k, r in results.items()}
+    split = split_zenith_deg if split_zenith_deg is not None else _common_split([v[0] for v in loaded.values()], truth)
+    comparisons = {}
+    for k, (lens, _, residuals) in loaded.items():
+        if progress:
+            progress(f"compare {k}")
+        comparisons[k] = compare(lens, truth, residuals, _held_out_for(held_out, k), label=k, grid=grid,
+                                 bin_deg=bin_deg, split_deg=split)
+        write_tables(comparisons[k], out)
+    central, ame = _role_labels(comparisons)
+    pupil = pupil_observability(comparisons[ame].lens, truth, thresholds) if ame else None
+    pc = pupil_curves(comparisons[ame].lens, truth) if ame else None
+    if pc is not None:
+        plots.pupil_curves({ame: pc}, out / "pupil.png", title="Pupil shift: recovered (band) against truth")
+    figs = _figures(comparisons, out, split)
+    t1 = table1(comparisons, ame)
+    write_csv(t1, out / "table1.csv")
+    t1_md = table1_markdown(t1, list(comparisons))
+    lm.atomic_write_text(out / "table1.md", t1_md + "\n")
+    s = build_summary(comparisons, truth, split, pupil, timings, versions)
+    write_json(s, out / "summary.json")
+    lm.atomic_write_text(out / "report.md", render_markdown(s, t1_md, figs, pc is not None))
+    return s
