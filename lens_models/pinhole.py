@@ -103,7 +103,8 @@ class PinholeModel(LensModel):
                 break
         fx_, fy_, r2, _ = _distort(dist, x, y)
         resid = ops.abs(fx_ - xd) + ops.abs(fy_ - yd)
-        valid = (r2 <= self.r_max * self.r_max) & (resid < 1e-10)
+        tol = 1e-10 if ops is NUMPY else 1e-5   # Dr.Jit runs in float32: converged means ~1e-7
+        valid = (r2 <= self.r_max * self.r_max) & (resid < tol)
         inv_n = 1.0 / ops.sqrt(x * x + y * y + 1.0)
         zero = 0.0 * xd
         return zero, zero, zero, x * inv_n, y * inv_n, inv_n, valid

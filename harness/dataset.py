@@ -1,0 +1,125 @@
+"""Reading data sets (SPEC 5) and their images.
+
+    from harness.dataset import load_dataset, read_image
+    ds = load_dataset("out/ci")          # refuses a folder without manifest.json (incomplete)
+    img = read_image(ds.image_paths[0])  # float32 (H, W) grey in [0, 1]
+    ds.truth[ds.truth.visible == 1]      # exact corner projections (NaN u, v where unseen)
+
+read_image takes EXR (OpenEXR package: opencv's wheel cannot read EXR) or PNG/JPG (8 or 16
+bit, colour converted to grey), and raises a one-line HhcalError for anything unreadable.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import lens_models as lm
+from lens_models import HhcalError
+
+from .scene import Scene, load_scene
+
+
+class DatasetError(HhcalError):
+    """A data set folder or image that cannot be used."""
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path)) as f:
+            ch = f.channels()
+            if "Y" in ch:
+                img = np.asarray(ch["Y"].pixels, dtype=np.float32)
+            else:
+                rgb = [k for k in ("R", "G", "B") if k in ch]
+                if not rgb:
+                    names = [k for k in ch if k != "A"]
+                    if not names:
+                        raise DatasetError(f"{path}: EXR without an image channel")
+                    rgb = names[:1]
+                img = np.mean([np.asarray(ch[k].pixels, dtype=np.float32) for k in rgb], axis=0)
+    except DatasetError:
+        raise
+    except Exception as exc:  # OpenEXR raises RuntimeError / OSError variants for bad files
+        raise DatasetError(f"{path}: unreadable EXR ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+    if img.ndim == 3:
+        img = img.mean(axis=-1)
+    return img.astype(np.float32)
+
+
+def _read_raster(path: Path) -> np.ndarray:
+    import cv2
+
+    data = np.fromfile(path, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise DatasetError(f"{path}: unreadable or truncated image")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2GRAY)
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    if img.dtype == np.uint16:
+        return img.astype(np.float32) / 65535.0
+    return img.astype(np.float32)
+
+
+def read_image(path) -> np.ndarray:
+    """float32 (H, W) grey image in [0, 1] (EXR: linear as stored) from EXR, PNG or JPG."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such image")
+    if path.suffix.lower() == ".exr":
+        img = _read_exr(path)
+    else:
+        img = _read_raster(path)
+    if img.size == 0:
+        raise DatasetError(f"{path}: empty image")
+    return img
+
+
+@dataclass
+class Dataset:
+    """A rendered data set: truth lens, scene, poses, truth corners, image paths, manifest."""
+
+    path: Path
+    lens: lm.LensModel
+    scene: Scene
+    poses: pd.DataFrame
+    truth: pd.DataFrame
+    image_paths: list = field(default_factory=list)
+    manifest: dict = field(default_factory=dict)
+
+    @property
+    def visible(self) -> pd.DataFrame:
+        """Truth rows of the corners inside the image circle and the sensor."""
+        return self.truth[self.truth["visible"] == 1]
+
+
+def load_dataset(path) -> Dataset:
+    """Open a complete data set folder (SPEC 5); images are the EXRs, in pose order."""
+    from calib.tables import read_corners, read_poses
+
+    path = Path(path)
+    if not path.is_dir():
+        raise DatasetError(f"{path}: no such data set folder")
+    man_path = path / "manifest.json"
+    if not man_path.is_file():
+        raise DatasetError(f"{path}: no manifest.json: not a data set, or an incomplete one (render it again)")
+    try:
+        manifest = json.loads(man_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{man_path}: unreadable manifest ({exc})") from None
+    lens = lm.load(path / "lens.toml")
+    scene = load_scene(path / "scene.toml")
+    poses = read_poses(path / "poses.csv")
+    truth = read_corners(path / "truth.csv", require_finite=False)
+    images = [path / "images" / f"pose_{int(k):03d}.exr" for k in poses["pose"]]
+    missing = [p for p in images if not p.is_file()]
+    if missing:
+        raise DatasetError(f"{path}: missing image {missing[0].relative_to(path)}")
+    return Dataset(path, lens, scene, poses, truth, images, manifest)

@@ -1,0 +1,297 @@
+"""`hhcal render`: a chessboard data set through a truth lens, with exact truth (SPEC 5, issue 3).
+
+    from harness.render import render_dataset
+    out = render_dataset("pancam_like@0.25", "scenes/ci_small.toml", "out/ci")
+
+writes into the folder
+
+    lens.toml, scene.toml       the truth lens as rendered (image_scale applied) and the scene
+    poses.csv                   board -> camera poses (calib.tables layout)
+    images/pose_000.exr         linear float render (OpenEXR, one channel Y); pose_000.png 8-bit preview
+    truth.csv                   every corner of every pose: pose, corner, X, Y, Z, u, v, zenith_deg,
+                                rho_px, visible, in_sensor (u, v float64 from lens_models.project;
+                                NaN where the lens cannot see the corner)
+    manifest.json               versions, timings, content hashes, cache key: written LAST
+
+The board is a one-sided area emitter carrying the chessboard texture (one texel per square,
+nearest filtering: the squares are exact), seen with max_depth 1, so shading is noise free
+and only anti-aliasing noise remains; rays that miss it see a grey background. The camera
+moves, the board stays: poses do not recompile the kernel. Same lens + scene (+ seed) again
+is a cache hit (the manifest's cache key), unless force=True.
+
+Image effects from [render], applied after the render in this order, each deterministic from
+the seed: Gaussian blur (blur_px), shot noise (shot_noise, std sqrt(I) * shot_noise), read
+noise (noise), clipping to [0, 1] when any noise is on, quantisation to bit_depth.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import lens_models as lm
+from lens_models import HhcalError, atomic_path, atomic_write_text
+
+from . import sensor as hs
+from .scene import Scene, corner_visibility, generate_poses, load_scene
+
+RENDER_VERSION = 1      # bump when a change alters rendered pixels or truth: invalidates caches
+MANIFEST = "manifest.json"
+
+
+# --- the Mitsuba scene -----------------------------------------------------------------------
+
+def board_shape_dict(mi, board) -> dict:
+    """The board as a rectangle emitter in the world (= board) frame, emitting toward -Z."""
+    x0, x1, y0, y1 = board.extent
+    T = mi.ScalarTransform4f().translate([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]) @ \
+        mi.ScalarTransform4f().scale([(x1 - x0) / 2, (y1 - y0) / 2, 1.0])
+    tex = board.texture().astype(np.float32)[:, :, None]      # row 0 = lowest Y = rectangle uv.y 0
+    return {"type": "rectangle", "to_world": T, "flip_normals": True,
+            "emitter": {"type": "area", "radiance": {"type": "bitmap", "bitmap": mi.Bitmap(tex), "raw": True,
+                                                     "filter_type": "nearest", "wrap_mode": "clamp"}}}
+
+
+def scene_dict(mi, board, sensor: dict, background: float) -> dict:
+    return {"type": "scene", "integrator": {"type": "path", "max_depth": 1}, "sensor": sensor,
+            "board": board_shape_dict(mi, board),
+            "background": {"type": "constant", "radiance": {"type": "rgb", "value": float(background)}}}
+
+
+class BoardRenderer:
+    """One Mitsuba scene (board + lens sensor); render(R, t, seed) -> (H, W) float32 image."""
+
+    def __init__(self, lens, scene: Scene, variant: str | None = None):
+        self.mi = hs.set_variant(variant or scene.render["variant"])
+        r = scene.render
+        self.spp = r["spp"]
+        self.lens = lens
+        self.scene = self.mi.load_dict(scene_dict(self.mi, scene.board, hs.sensor_dict(lens, r["spp"], r["sampler"]),
+                                                  r["background"]))
+        self.sensor = hs.lens_sensor(self.scene)
+
+    def render(self, R, t, seed: int) -> np.ndarray:
+        import drjit as dr
+
+        self.sensor.set_pose(R, t)
+        img = self.mi.render(self.scene, seed=int(seed), spp=self.spp)
+        out = np.array(img, dtype=np.float32)[:, :, 0]
+        dr.sync_thread()
+        return out
+
+
+# --- seeds and image effects -----------------------------------------------------------------
+
+def pose_seed(seed: int, pose: int, stream: int = 0) -> int:
+    """A 32-bit seed for one pose and purpose, from the scene seed."""
+    return int(np.random.SeedSequence([int(seed), int(pose), int(stream)]).generate_state(1)[0])
+
+
+def apply_effects(img: np.ndarray, render: dict, seed: int, pose: int) -> np.ndarray:
+    """Blur, shot noise, read noise, quantisation (see the module docstring); all off by default."""
+    out = img.astype(np.float64)
+    if render["blur_px"] > 0:
+        from scipy.ndimage import gaussian_filter
+
+        out = gaussian_filter(out, render["blur_px"], mode="nearest")
+    noisy = render["shot_noise"] > 0 or render["noise"] > 0
+    if noisy:
+        rng = np.random.default_rng(pose_seed(seed, pose, 1))
+        if render["shot_noise"] > 0:
+            out = out + render["shot_noise"] * np.sqrt(np.clip(out, 0, None)) * rng.standard_normal(out.shape)
+        if render["noise"] > 0:
+            out = out + render["noise"] * rng.standard_normal(out.shape)
+        out = np.clip(out, 0.0, 1.0)
+    depth = render["bit_depth"]
+    if depth != "float":
+        levels = 2 ** int(depth) - 1
+        out = np.round(np.clip(out, 0.0, 1.0) * levels) / levels
+    return out.astype(np.float32)
+
+
+# --- output files ----------------------------------------------------------------------------
+
+def write_exr(path, img: np.ndarray) -> None:
+    """One-channel (Y) float32 EXR, written synchronously and atomically."""
+    import OpenEXR
+
+    img = np.ascontiguousarray(img, dtype=np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, {"Y": img}) as f:
+            f.write(str(tmp))
+
+
+def write_png(path, img: np.ndarray) -> None:
+    """8-bit preview: linear values times 255, clipped."""
+    import cv2
+
+    q = np.round(np.clip(img, 0.0, 1.0) * 255.0).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), q):
+            raise HhcalError(f"{path}: cannot write PNG")
+
+
+def truth_table(lens, scene: Scene, poses: pd.DataFrame) -> pd.DataFrame:
+    """Every corner of every pose with its exact projection, zenith, radius and visibility."""
+    from calib.tables import rodrigues_to_matrix
+
+    R = rodrigues_to_matrix(poses[["rx", "ry", "rz"]].to_numpy())
+    t = poses[["tx", "ty", "tz"]].to_numpy()
+    P, q, valid, in_sensor = corner_visibility(lens, scene, R, t)
+    n, N = valid.shape
+    X = np.tile(scene.board.corners_board(), (n, 1))
+    P, q, valid = P.reshape(-1, 3), q.reshape(-1, 2), valid.ravel()
+    geo_zen = np.degrees(np.arctan2(np.hypot(P[:, 0], P[:, 1]), P[:, 2]))
+    qs = np.where(valid[:, None], q, 0.0)
+    ray_zen = lens.zenith_deg_of_pixel(qs)
+    if hasattr(lens, "to_ideal"):
+        rho = np.hypot(*lens.to_ideal(qs[:, 0], qs[:, 1]))
+    else:
+        rho = np.hypot(qs[:, 0] - lens.center[0], qs[:, 1] - lens.center[1])
+    return pd.DataFrame({
+        "pose": np.repeat(poses["pose"].to_numpy(), N), "corner": np.tile(np.arange(N), n),
+        "X": X[:, 0], "Y": X[:, 1], "Z": X[:, 2], "u": q[:, 0], "v": q[:, 1],
+        "zenith_deg": np.where(valid, ray_zen, geo_zen), "rho_px": np.where(valid, rho, np.nan),
+        "visible": in_sensor.ravel().astype(int), "in_sensor": in_sensor.ravel().astype(int)})
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def versions() -> dict:
+    import cv2
+    import drjit
+    import mitsuba
+    import OpenEXR
+    import scipy
+
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        hh = version("hhcal")
+    except PackageNotFoundError:
+        hh = "unknown"
+    return {"hhcal": hh, "render_version": RENDER_VERSION, "python": platform.python_version(),
+            "mitsuba": mitsuba.__version__, "drjit": drjit.__version__, "numpy": np.__version__,
+            "scipy": scipy.__version__, "pandas": pd.__version__, "opencv": cv2.__version__,
+            "openexr": getattr(OpenEXR, "__version__", "?")}
+
+
+def cache_key(lens, scene: Scene) -> str:
+    """What decides the rendered bytes: the lens file, the scene file, the renderer version."""
+    import mitsuba
+
+    blob = json.dumps({"lens": lm.dumps(lens), "scene": scene.to_toml(), "render_version": RENDER_VERSION,
+                       "mitsuba": mitsuba.__version__}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def cached(out_dir: Path, key: str) -> bool:
+    """True when out_dir holds a complete data set with this cache key and unchanged files."""
+    try:
+        man = json.loads((out_dir / MANIFEST).read_text())
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        return False
+    if man.get("cache_key") != key:
+        return False
+    files = man.get("files", {})
+    return bool(files) and all((out_dir / f).is_file() and _sha256(out_dir / f) == h for f, h in files.items())
+
+
+def _progress(msg: str, enabled: bool) -> None:
+    if enabled:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _clear(out_dir: Path) -> None:
+    """Make a previous (other) data set in out_dir visibly incomplete before overwriting it."""
+    (out_dir / MANIFEST).unlink(missing_ok=True)
+    img = out_dir / "images"
+    if img.is_dir():
+        for f in img.glob("pose_*.*"):
+            f.unlink()
+
+
+def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool = False) -> Path:
+    """Render a data set (SPEC 5) into out_dir and return it; a cache hit returns at once.
+
+    lens: a LensModel or a spec for lens_models.resolve (None: the scene's `lens`); scene: a
+    Scene or a scene file path.
+    """
+    t_start = time.perf_counter()
+    scene = load_scene(scene)
+    lens = scene.lens_for_render(lens)
+    out_dir = Path(out_dir)
+    key = cache_key(lens, scene)
+    if not force and cached(out_dir, key):
+        _progress(f"render: {out_dir} is up to date (cache key {key[:12]})", progress)
+        return out_dir
+    poses = generate_poses(scene, lens)
+    truth = truth_table(lens, scene, poses)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _clear(out_dir)
+    atomic_write_text(out_dir / "lens.toml", lm.dumps(lens))
+    atomic_write_text(out_dir / "scene.toml", scene.to_toml())
+    from calib.tables import rodrigues_to_matrix, write_table
+
+    write_table(poses, out_dir / "poses.csv")
+    write_table(truth, out_dir / "truth.csv")
+    t0 = time.perf_counter()
+    renderer = BoardRenderer(lens, scene)
+    t_setup = time.perf_counter() - t0
+    R = rodrigues_to_matrix(poses[["rx", "ry", "rz"]].to_numpy())
+    t = poses[["tx", "ty", "tz"]].to_numpy()
+    per_pose = []
+    n = len(poses)
+    for k in range(n):
+        t1 = time.perf_counter()
+        img = renderer.render(R[k], t[k], pose_seed(scene.seed, k))
+        img = apply_effects(img, scene.render, scene.seed, k)
+        write_exr(out_dir / "images" / f"pose_{k:03d}.exr", img)
+        write_png(out_dir / "images" / f"pose_{k:03d}.png", img)
+        per_pose.append(time.perf_counter() - t1)
+        vis = int(truth.loc[truth["pose"] == k, "visible"].sum())
+        _progress(f"render: pose {k + 1}/{n}  {per_pose[-1]:.2f} s  {vis}/{scene.board.n_corners} corners visible", progress)
+    files = ["lens.toml", "scene.toml", "poses.csv", "truth.csv"] + \
+        [f"images/pose_{k:03d}.{ext}" for k in range(n) for ext in ("exr", "png")]
+    manifest = {
+        "format": "hhcal-dataset", "cache_key": key, "lens": lens.name, "model": lens.model_name,
+        "scene": scene.name, "seed": scene.seed, "poses": n, "image_size": list(lens.image_size),
+        "spp": scene.render["spp"], "variant": renderer.mi.variant(), "versions": versions(),
+        "timings": {"total_s": time.perf_counter() - t_start, "setup_s": t_setup, "per_pose_s": per_pose},
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "host": {"cpus": os.cpu_count(), "machine": platform.machine()},
+        "files": {f: _sha256(out_dir / f) for f in files},
+    }
+    atomic_write_text(out_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    _progress(f"render: wrote {n} images to {out_dir} in {manifest['timings']['total_s']:.1f} s", progress)
+    return out_dir
+
+
+# --- command line ----------------------------------------------------------------------------
+
+def add_arguments(p) -> None:
+    p.add_argument("--lens", help="truth lens: a lens file or a built-in name (name@scale); default: the scene's lens")
+    p.add_argument("--scene", required=True, help="scene file (SPEC 4) or a shipped scene name (ci_small, pancam_60, ...)")
+    p.add_argument("--out", required=True, help="output folder (SPEC 5)")
+    p.add_argument("--force", action="store_true", help="render even when the folder already holds this data set")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def run(args) -> int:
+    out = render_dataset(args.lens, args.scene, args.out, progress=not args.quiet, force=args.force)
+    print(out)
+    return 0

@@ -1,0 +1,484 @@
+"""Scenes (SPEC 4): the chessboard, the scene file, and the pose generator.
+
+A scene file is TOML with strict keys (a typo is an error, never a silent default):
+
+    seed = 1                       # every random choice (poses, film samples, noise) follows from it
+    name = "ci_small"              # optional, free text
+    lens = "pancam_like@0.25"      # optional default lens (a file or built-in name); --lens overrides
+
+    [board]
+    squares = [10, 7]              # columns, rows of squares; one even, one odd (no 180-degree symmetry)
+    square_mm = 100.0
+    white = 0.9                    # radiance of the white squares and the one-square white border
+    black = 0.1                    # radiance of the black squares
+
+    [poses]
+    mode = "uniform"               # "uniform" (default) or "near_far"
+    count = 60                     # uniform: number of boards
+    zenith_deg = [0.0, 135.0]      # board-centre zenith range, sampled uniformly in solid angle
+    azimuth_deg = [0.0, 360.0]
+    distance_mm = [900.0, 2500.0]  # uniform: board-centre distance from the lens
+    tilt_deg = [0.0, 50.0]         # board normal away from the line of sight
+    max_view_deg = 70.0            # no corner seen more obliquely than this (angle to the board normal)
+
+    # near_far mode (issue 8): `lines` lines of sight, uniform in solid angle; on each line one
+    # board per distance range, so every direction is seen near AND far. That parallax is
+    # what makes a moving entrance pupil observable (SPEC 11). count = lines * len(ranges);
+    # pose p lies on line p // len(ranges) at range p % len(ranges).
+    # mode = "near_far"
+    # lines = 20
+    # distance_ranges_mm = [[400.0, 700.0], [3000.0, 6000.0]]
+
+    [render]
+    spp = 16
+    sampler = "stratified"         # "stratified" (jittered, spp a square), "independent", "grid" (strata centres)
+    variant = "llvm_ad_rgb"        # any llvm_* / cuda_* variant; scalar variants are refused
+    image_scale = 1.0              # render the lens scaled (SPEC 3) for quick runs
+    background = 0.5               # radiance seen where a ray misses the board
+    blur_px = 0.0                  # Gaussian blur sigma (px); 0 = off
+    noise = 0.0                    # read noise, standard deviation in full-scale units; 0 = off
+    shot_noise = 0.0               # shot noise std at full-scale white (scales as sqrt(signal)); 0 = off
+    bit_depth = "float"            # 8, 16 or "float" (no quantisation)
+
+Board frame and corner ids (fixed for every stage): nx = squares[0] - 1 inner corners along
+X, ny = squares[1] - 1 along Y; corner k = j*nx + i is at (i*square_mm, j*square_mm, 0). The
+square diagonally before corner 0 (x in [-s, 0], y in [-s, 0]) is black, and a one-square
+white border surrounds the squares. The camera sees the board's -Z side (the board normal
++Z points away from the lens).
+
+Poses are board -> camera (X_cam = R X_board + t), Rodrigues vector, mm. The board centre
+sits on a line of sight from the lens; lines of sight come from a shifted R2 low-discrepancy
+sequence mapped to equal solid angle (so the field is covered evenly, not just on average);
+distance, tilt, tilt azimuth and in-plane roll are drawn from the seeded generator. A board
+that shows fewer than MIN_VISIBLE_FRACTION of its corners, or shows a corner more obliquely
+than max_view_deg (grazing views make slivers no detector can measure), is redrawn on the
+same line of sight (distance, tilt, roll), so the directions stay uniform in solid angle.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import lens_models as lm
+from lens_models import HhcalError
+from lens_models import tomlw
+
+MIN_VISIBLE_FRACTION = 0.25
+MAX_REDRAWS = 200
+
+
+class SceneError(HhcalError):
+    """A scene file that cannot be used, with a one-line reason."""
+
+
+# key -> (default, kind); kind is a checker name, see _check
+_SCHEMA = {
+    "": {"seed": (1, "int"), "name": ("", "str"), "lens": (None, "str")},
+    "board": {"squares": ([10, 7], "int2"), "square_mm": (100.0, "pos"), "white": (0.9, "unit"),
+              "black": (0.1, "unit")},
+    "poses": {"mode": ("uniform", "str"), "count": (None, "int"), "zenith_deg": ([0.0, 135.0], "range"),
+              "azimuth_deg": ([0.0, 360.0], "range"), "distance_mm": (None, "range"), "tilt_deg": ([0.0, 50.0], "range"),
+              "max_view_deg": (70.0, "pos"),
+              "lines": (None, "int"), "distance_ranges_mm": (None, "ranges")},
+    "render": {"spp": (16, "int"), "sampler": ("stratified", "str"), "variant": ("llvm_ad_rgb", "str"),
+               "image_scale": (1.0, "pos"), "background": (0.5, "unit"), "blur_px": (0.0, "nonneg"),
+               "noise": (0.0, "nonneg"), "shot_noise": (0.0, "nonneg"), "bit_depth": ("float", "depth")},
+}
+_UNIFORM_DEFAULTS = {"count": 60, "distance_mm": [900.0, 2500.0]}
+SAMPLERS = ("stratified", "independent", "grid")
+
+
+def _check(key: str, v, kind: str):
+    """Validate and normalise one value; returns it in canonical form."""
+    def fail(why):
+        raise SceneError(f"{key} {why}, got {v!r}")
+
+    if kind == "str":
+        if not isinstance(v, str):
+            fail("must be a string")
+        return v
+    if kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int):
+            fail("must be an integer")
+        return int(v)
+    if kind == "depth":
+        if v in (8, 16, "float"):
+            return v
+        fail('must be 8, 16 or "float"')
+    if kind in ("pos", "nonneg", "unit"):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            fail("must be a finite number")
+        v = float(v)
+        if kind == "pos" and not v > 0:
+            fail("must be positive")
+        if kind == "nonneg" and v < 0:
+            fail("must be >= 0")
+        if kind == "unit" and not 0 <= v <= 1:
+            fail("must be in [0, 1]")
+        return v
+    if kind == "int2":
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in v)):
+            fail("must be two integers")
+        return [int(x) for x in v]
+    if kind == "range":
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                             and math.isfinite(x) for x in v)):
+            fail("must be [low, high] numbers")
+        lo, hi = float(v[0]), float(v[1])
+        if lo > hi:
+            fail("must have low <= high")
+        return [lo, hi]
+    if kind == "ranges":
+        if not (isinstance(v, list) and v):
+            fail("must be a non-empty list of [low, high] ranges")
+        return [_check(f"{key}[{i}]", r, "range") for i, r in enumerate(v)]
+    raise AssertionError(kind)
+
+
+def _normalise(d: dict) -> dict:
+    """Strict keys, types and defaults: the canonical scene dictionary."""
+    if not isinstance(d, dict):
+        raise SceneError("a scene must be a TOML table")
+    out = {}
+    for k, v in d.items():
+        if k in _SCHEMA and k:
+            continue
+        if k not in _SCHEMA[""]:
+            raise SceneError(f"unknown key {k!r} (known: {', '.join(list(_SCHEMA[''])+ [t for t in _SCHEMA if t])})")
+    for k, (default, kind) in _SCHEMA[""].items():
+        v = d.get(k, default)
+        if v is not None:
+            out[k] = _check(k, v, kind)
+    for table, keys in _SCHEMA.items():
+        if not table:
+            continue
+        sub = d.get(table, {})
+        if not isinstance(sub, dict):
+            raise SceneError(f"[{table}] must be a table")
+        for k in sub:
+            if k not in keys:
+                raise SceneError(f"unknown key {table}.{k} (known: {', '.join(keys)})")
+        out[table] = {}
+        for k, (default, kind) in keys.items():
+            v = sub.get(k, default)
+            if v is not None:
+                out[table][k] = _check(f"{table}.{k}", v, kind)
+    _check_consistency(out)
+    return out
+
+
+def _check_consistency(d: dict) -> None:
+    b, p, r = d["board"], d["poses"], d["render"]
+    sx, sy = b["squares"]
+    if sx < 2 or sy < 2:
+        raise SceneError(f"board.squares must be at least [2, 2] (one inner corner), got {b['squares']}")
+    if (sx + sy) % 2 == 0:
+        raise SceneError(f"board.squares = {b['squares']}: one count must be even and one odd, "
+                         "or the pattern is 180-degree symmetric and its orientation ambiguous")
+    if b["white"] <= b["black"]:
+        raise SceneError(f"board.white ({b['white']}) must be brighter than board.black ({b['black']})")
+    z0, z1 = p["zenith_deg"]
+    if z0 < 0 or z1 > 180:
+        raise SceneError(f"poses.zenith_deg = {p['zenith_deg']} must lie in [0, 180]")
+    a0, a1 = p["azimuth_deg"]
+    if a1 - a0 > 360:
+        raise SceneError(f"poses.azimuth_deg = {p['azimuth_deg']} spans more than 360 degrees")
+    t0, t1 = p["tilt_deg"]
+    if t0 < 0 or t1 >= 90:
+        raise SceneError(f"poses.tilt_deg = {p['tilt_deg']} must lie in [0, 90) (the board must face the lens)")
+    if not t1 < p["max_view_deg"] < 90:
+        raise SceneError(f"poses.max_view_deg = {p['max_view_deg']} must lie between the largest tilt ({t1:g}) and 90")
+    mode = p["mode"]
+    if mode == "uniform":
+        for k in ("lines", "distance_ranges_mm"):
+            if k in p:
+                raise SceneError(f"poses.{k} belongs to mode \"near_far\", not \"uniform\"")
+        for k, v in _UNIFORM_DEFAULTS.items():
+            p.setdefault(k, copy.deepcopy(v))
+        ranges = [p["distance_mm"]]
+    elif mode == "near_far":
+        if "distance_mm" in p:
+            raise SceneError("poses.distance_mm belongs to mode \"uniform\"; near_far uses poses.distance_ranges_mm")
+        for k in ("lines", "distance_ranges_mm"):
+            if k not in p:
+                raise SceneError(f"mode \"near_far\" needs poses.{k}")
+        ranges = p["distance_ranges_mm"]
+        n = p["lines"] * len(ranges)
+        if p.get("count", n) != n:
+            raise SceneError(f"poses.count = {p['count']} but near_far gives lines * ranges = {n} boards")
+        p["count"] = n
+    else:
+        raise SceneError(f"poses.mode must be \"uniform\" or \"near_far\", got {mode!r}")
+    if p["count"] < 1 or p.get("lines", 1) < 1:
+        raise SceneError("poses.count and poses.lines must be at least 1")
+    for lo, hi in ranges:
+        if lo <= 0:
+            raise SceneError(f"distances must be positive, got [{lo}, {hi}]")
+    if r["spp"] < 1:
+        raise SceneError(f"render.spp must be at least 1, got {r['spp']}")
+    if r["sampler"] not in SAMPLERS:
+        raise SceneError(f"render.sampler must be one of {', '.join(SAMPLERS)}, got {r['sampler']!r}")
+    if r["sampler"] != "independent" and math.isqrt(r["spp"]) ** 2 != r["spp"]:
+        raise SceneError(f"render.spp = {r['spp']} must be a square (4, 16, 64, ...) for sampler {r['sampler']!r}")
+    if r["variant"].startswith("scalar"):
+        raise SceneError(f"render.variant {r['variant']!r} is refused: scalar variants call the Python sensor per "
+                         "sample (about 100x slower); use llvm_ad_rgb or a cuda_ad_* variant")
+    if not r["variant"].startswith(("llvm_", "cuda_")):
+        raise SceneError(f"render.variant must be an llvm_* or cuda_* Mitsuba variant, got {r['variant']!r}")
+
+
+@dataclass(frozen=True)
+class Board:
+    """The chessboard: squares (columns, rows), square size, radiances. Frame in the module docstring."""
+
+    squares: tuple
+    square_mm: float
+    white: float = 0.9
+    black: float = 0.1
+
+    @property
+    def inner(self) -> tuple:
+        return (self.squares[0] - 1, self.squares[1] - 1)
+
+    @property
+    def n_corners(self) -> int:
+        return self.inner[0] * self.inner[1]
+
+    def corners_board(self) -> np.ndarray:
+        """(N, 3) inner corners in the board frame (mm), id k = j*nx + i."""
+        nx, ny = self.inner
+        j, i = np.divmod(np.arange(nx * ny), nx)
+        return np.stack([i * self.square_mm, j * self.square_mm, np.zeros(nx * ny)], axis=-1)
+
+    @property
+    def extent(self) -> tuple:
+        """(x0, x1, y0, y1) mm of the whole board including its one-square white border."""
+        s = self.square_mm
+        return (-2 * s, (self.squares[0] - 0) * s, -2 * s, (self.squares[1] - 0) * s)
+
+    @property
+    def centre(self) -> np.ndarray:
+        x0, x1, y0, y1 = self.extent
+        return np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
+
+    def texture(self) -> np.ndarray:
+        """(rows, cols) radiance texture, one texel per square plus the border; row 0 at the lowest Y."""
+        sx, sy = self.squares
+        tex = np.full((sy + 2, sx + 2), self.white)
+        q, p = np.mgrid[0:sy, 0:sx]
+        tex[1:-1, 1:-1] = np.where((p + q) % 2 == 0, self.black, self.white)
+        return tex
+
+    def radiance_at(self, x, y) -> np.ndarray:
+        """Radiance at board points (x, y) mm from the geometry (not the texture); NaN off the board."""
+        s = self.square_mm
+        x0, x1, y0, y1 = self.extent
+        inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+        p = np.floor(np.where(inside, x, 0.0) / s).astype(np.int64) + 1   # square column; 0: before corner 0
+        q = np.floor(np.where(inside, y, 0.0) / s).astype(np.int64) + 1
+        in_squares = (p >= 0) & (p < self.squares[0]) & (q >= 0) & (q < self.squares[1])
+        val = np.where(in_squares & ((p + q) % 2 == 0), self.black, self.white)
+        return np.where(inside, val, np.nan)
+
+
+class Scene:
+    """A validated scene: attribute access to its tables, canonical TOML, lens-dependent checks."""
+
+    def __init__(self, d: dict, source: str = "scene"):
+        self.source = source
+        self.data = _normalise(d)
+        b = self.data["board"]
+        self.board = Board(tuple(b["squares"]), b["square_mm"], b["white"], b["black"])
+
+    seed = property(lambda self: self.data["seed"])
+    name = property(lambda self: self.data.get("name", ""))
+    lens = property(lambda self: self.data.get("lens"))
+    poses = property(lambda self: self.data["poses"])
+    render = property(lambda self: self.data["render"])
+
+    @property
+    def count(self) -> int:
+        return self.poses["count"]
+
+    @property
+    def distance_ranges(self) -> list:
+        p = self.poses
+        return p["distance_ranges_mm"] if p["mode"] == "near_far" else [p["distance_mm"]]
+
+    def to_dict(self) -> dict:
+        return copy.deepcopy(self.data)
+
+    def to_toml(self) -> str:
+        return tomlw.dumps(self.data)
+
+    def lens_for_render(self, lens) -> lm.LensModel:
+        """The lens as rendered: resolved from a spec if needed, scaled by render.image_scale."""
+        if lens is None:
+            if not self.lens:
+                raise SceneError(f"{self.source}: no lens given and the scene names none (lens = ...)")
+            lens = self.lens
+        m = lm.resolve(lens) if isinstance(lens, (str, Path)) else lens
+        s = self.render["image_scale"]
+        return m if s == 1.0 else lm.scale(m, s)
+
+    def validate(self, lens) -> None:
+        """Checks that need the lens: the zenith range and whether the board fits the field."""
+        z1 = self.poses["zenith_deg"][1]
+        if z1 > lens.max_zenith_deg + 1e-9:
+            raise SceneError(f"{self.source}: poses.zenith_deg reaches {z1:g} deg, beyond the lens "
+                             f"(max_zenith_deg = {lens.max_zenith_deg:g})")
+        d_min = min(lo for lo, _ in self.distance_ranges)
+        R = np.eye(3)
+        t = np.array([0.0, 0.0, d_min]) - self.board.centre
+        q, ok = lens.project(self.board.corners_board() @ R.T + t)
+        inside = ok & lens.in_sensor(np.where(ok[:, None], q, 0.0))
+        if not inside.all():
+            w = self.board.square_mm * (self.board.squares[0] + 2)
+            raise SceneError(f"{self.source}: the board ({w:g} mm wide) cannot fit the field: seen head-on on the "
+                             f"axis at the nearest distance {d_min:g} mm, {int((~inside).sum())} of its "
+                             f"{inside.size} corners fall outside the image")
+
+    def __repr__(self):
+        return f"<Scene {self.name!r} seed={self.seed} {self.poses['mode']} x{self.count}>"
+
+
+def load_scene(path_or_dict) -> Scene:
+    """A Scene from a file path, a parsed dictionary, or a Scene (returned as is)."""
+    if isinstance(path_or_dict, Scene):
+        return path_or_dict
+    if isinstance(path_or_dict, dict):
+        return Scene(path_or_dict, "scene")
+    path = Path(path_or_dict)
+    if not path.exists() and not path.suffix and (_SCENES / f"{path}.toml").exists():
+        path = _SCENES / f"{path}.toml"       # a shipped scene by name
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such scene file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read ({exc})") from None
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        return Scene(d, str(path))
+    except SceneError as exc:
+        raise SceneError(f"{path}: {exc}") from None
+
+
+_SCENES = Path(__file__).resolve().parents[1] / "scenes"
+
+
+# --- poses ---------------------------------------------------------------------------------
+
+def _r2_points(n: int, shift: np.ndarray) -> np.ndarray:
+    """(n, 2) points of Roberts' R2 low-discrepancy sequence in [0, 1)^2, shifted."""
+    g = 1.32471795724474602596   # plastic number
+    alpha = np.array([1 / g, 1 / g ** 2])
+    return np.mod(shift + np.arange(1, n + 1)[:, None] * alpha, 1.0)
+
+
+def lines_of_sight(scene: Scene, n: int, rng) -> np.ndarray:
+    """(n, 3) unit directions, even in solid angle over the scene's zenith and azimuth ranges."""
+    z0, z1 = np.radians(scene.poses["zenith_deg"])
+    a0, a1 = np.radians(scene.poses["azimuth_deg"])
+    s = _r2_points(n, rng.uniform(0, 1, 2))
+    s = s[rng.permutation(n)]          # the sequence order would correlate with the pose index
+    cz = np.cos(z0) + s[:, 0] * (np.cos(z1) - np.cos(z0))
+    az = a0 + s[:, 1] * (a1 - a0)
+    sz = np.sqrt(np.clip(1 - cz * cz, 0, None))
+    return np.stack([sz * np.cos(az), sz * np.sin(az), cz], axis=-1)
+
+
+def _perp_basis(v: np.ndarray):
+    """Two unit vectors orthogonal to the unit vectors v (n, 3) and to each other."""
+    helper = np.where(np.abs(v[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    e1 = np.cross(helper, v)
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    return e1, np.cross(v, e1)
+
+
+def _matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations -> (n, 3) Rodrigues vectors (robust near 0 and pi)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def _board_poses(scene: Scene, los: np.ndarray, dist: np.ndarray, rng):
+    """Rotations and translations placing the board centre at dist * los, tilted and rolled."""
+    n = len(los)
+    t0, t1 = np.radians(scene.poses["tilt_deg"])
+    tilt = rng.uniform(t0, t1, n)
+    psi = rng.uniform(0, 2 * np.pi, n)
+    roll = rng.uniform(0, 2 * np.pi, n)
+    e1, e2 = _perp_basis(los)
+    normal = np.cos(tilt)[:, None] * los + np.sin(tilt)[:, None] * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
+    f1, f2 = _perp_basis(normal)
+    bx = np.cos(roll)[:, None] * f1 + np.sin(roll)[:, None] * f2
+    by = np.cross(normal, bx)
+    R = np.stack([bx, by, normal], axis=-1)       # columns: board axes in the camera frame
+    t = dist[:, None] * los - R @ scene.board.centre
+    return R, t
+
+
+def corner_visibility(lens, scene: Scene, R: np.ndarray, t: np.ndarray):
+    """Every corner of every pose: camera points P (n, N, 3), pixels q (n, N, 2), valid (in front
+    and inside the image circle), in_sensor (valid and inside the sensor)."""
+    X = scene.board.corners_board()
+    P = np.einsum("nij,kj->nki", R, X) + t[:, None, :]
+    q, valid = lens.project(P)
+    in_sensor = valid & lens.in_sensor(np.where(valid[..., None], q, 0.0))
+    return P, q, valid, in_sensor
+
+
+def view_angle_deg(P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(n, N) angle between the line of sight to each corner P (n, N, 3) and its board's normal."""
+    normal = R[:, None, :, 2]
+    c = np.sum(P * normal, axis=-1) / np.linalg.norm(P, axis=-1)
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def generate_poses(scene, lens) -> pd.DataFrame:
+    """Board poses (calib.tables.POSE_COLUMNS), deterministic from scene.seed; see the module docstring."""
+    from calib.tables import POSE_COLUMNS
+
+    scene = load_scene(scene)
+    lens = lm.resolve(lens) if isinstance(lens, (str, Path)) else lens
+    scene.validate(lens)
+    rng = np.random.default_rng([scene.seed, 0x905E])
+    ranges = scene.distance_ranges
+    per_line = len(ranges) if scene.poses["mode"] == "near_far" else 1
+    n_lines = scene.count // per_line
+    los = np.repeat(lines_of_sight(scene, n_lines, rng), per_line, axis=0)
+    lo = np.array([ranges[k % len(ranges)][0] for k in range(scene.count)])
+    hi = np.array([ranges[k % len(ranges)][1] for k in range(scene.count)])
+    R = np.empty((scene.count, 3, 3))
+    t = np.empty((scene.count, 3))
+    todo = np.arange(scene.count)
+    need = MIN_VISIBLE_FRACTION * scene.board.n_corners
+    for _ in range(MAX_REDRAWS):
+        Rn, tn = _board_poses(scene, los[todo], rng.uniform(lo[todo], hi[todo]), rng)
+        P, _, _, seen = corner_visibility(lens, scene, Rn, tn)
+        ok = (seen.sum(axis=1) >= need) & (view_angle_deg(P, Rn).max(axis=1) <= scene.poses["max_view_deg"])
+        R[todo[ok]], t[todo[ok]] = Rn[ok], tn[ok]
+        todo = todo[~ok]
+        if todo.size == 0:
+            break
+    else:
+        k = int(todo[0])
+        zen = math.degrees(math.acos(np.clip(los[k, 2], -1, 1)))
+        raise SceneError(f"{scene.source}: the board cannot fit the field: after {MAX_REDRAWS} draws, pose {k} "
+                         f"(zenith {zen:.1f} deg) never shows {MIN_VISIBLE_FRACTION:.0%} of its corners in the image "
+                         f"with every corner seen within max_view_deg = {scene.poses['max_view_deg']:g}")
+    rv = _matrix_to_rodrigues(R)
+    df = pd.DataFrame(np.column_stack([rv, t]), columns=POSE_COLUMNS[1:])
+    df.insert(0, "pose", np.arange(scene.count))
+    return df
