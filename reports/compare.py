@@ -585,6 +585,7 @@ def run(args) -> int:
         from calib.tables import read_corners
 
         held = read_corners(args.held_out)
+    check_same_sensor(lens, truth)
     out = Path(args.out) if args.out else Path(args.result).with_suffix(".compare")
     label = args.label or lens.model_name
     print(f"compare {args.result} against {args.truth} ...", file=sys.stderr)

@@ -59,14 +59,15 @@ def _first(d: dict, *keys):
 def nested_test(lens) -> dict | None:
     """The calibrator's nested-model test (AME vs AME without pupil) from lens.fit, if present."""
     fit = getattr(lens, "fit", None) or {}
-    for key in ("pupil", "nested", "nested_test"):
+    for key in ("nested", "nested_test", "pupil"):
         sub = fit.get(key)
         if isinstance(sub, dict) and _first(sub, "p_value", "pvalue") is not None:
-            return {"test": _first(sub, "test", "name") or key,
+            has_f = "f_stat" in sub
+            return {"test": _first(sub, "test", "name") or ("nested F-test" if has_f else key),
                     "statistic": _first(sub, "statistic", "f_stat", "lr_stat", "chi2"),
                     "p_value": float(_first(sub, "p_value", "pvalue")),
-                    "rms_no_pupil": _first(sub, "rms_no_pupil", "rms_coord_no_pupil", "rms_without_pupil"),
-                    "source": "calibrator"}
+                    "rms_no_pupil": _first(sub, "rms_no_pupil", "rms_coord_nested", "rms_without_pupil"),
+                    "source": "calibrator" + (f" ({sub['model']})" if "model" in sub else "")}
     return None
 
 
@@ -87,7 +88,11 @@ def pupil_observability(lens, truth=None, th: PupilThresholds = PupilThresholds(
         return None
     std = fit_std(lens)
     s_c2, s_b2 = float(std.get("c2", np.nan)), float(std.get("b2", np.nan))
-    t2 = max(lens.rho_max - lens.rho_s, 0.0) ** 2
+    fit = getattr(lens, "fit", None) or {}
+    figures = fit.get("pupil") if isinstance(fit.get("pupil"), dict) else {}
+    # "the edge": the calibrator's (the outermost observed radius) when it gives one, else the image circle
+    edge = float(figures.get("edge_rho_px", lens.rho_max))
+    t2 = max(edge - lens.rho_s, 0.0) ** 2
     test = nested_test(lens)
     if test is None:
         z = abs(lens.c2) / s_c2 if s_c2 > 0 else 0.0
@@ -95,16 +100,17 @@ def pupil_observability(lens, truth=None, th: PupilThresholds = PupilThresholds(
                 "source": "compare (Wald test on c2: no nested-model test in the result)"}
     out = {"c2": lens.c2, "std_c2": s_c2, "b2": lens.b2, "std_b2": s_b2,
            "rel_std_c2": s_c2 / abs(lens.c2) if lens.c2 != 0 else math.inf,
-           "rho_s_px": lens.rho_s, "edge_rho_px": lens.rho_max,
+           "rho_s_px": lens.rho_s, "edge_rho_px": edge,
            "r_o_edge_mm": lens.c2 * t2, "std_r_o_edge_mm": s_c2 * t2,
            "z_o_edge_mm": lens.b2 * t2, "std_z_o_edge_mm": s_b2 * t2,
            **{f"test_{k}": v for k, v in test.items()}, "thresholds": asdict(th)}
-    fit = getattr(lens, "fit", None) or {}
-    corr = _first(fit.get("pupil", {}) if isinstance(fit.get("pupil"), dict) else {}, "correlations", "corr")
-    if corr is not None:
+    corr = {k: v for k, v in figures.items() if k.startswith("corr")}
+    if corr:
         out["correlations"] = corr
+    if isinstance(fit.get("verdict"), str):
+        out["calibrator_verdict"] = fit["verdict"]
     if truth is not None and hasattr(truth, "meridian"):
-        r_edge = float(truth.meridian(np.array([min(lens.rho_max, truth.rho_max)]))[0][0])
+        r_edge = float(truth.meridian(np.array([min(edge, truth.rho_max)]))[0][0])
         out["truth_r_o_edge_mm"] = r_edge
         if getattr(truth, "c2", None) is not None:
             out["truth_c2"], out["truth_b2"] = truth.c2, truth.b2
@@ -370,16 +376,25 @@ def _pupil_section(p: dict | None, has_fig: bool) -> list[str]:
     lines = [f"**Verdict: {p['verdict_text']}**", ""]
     rows = [("c2 [mm/px^2]", p["c2"], p["std_c2"], p.get("truth_c2"), p.get("z_c2")),
             ("b2 [mm/px^2]", p["b2"], p["std_b2"], p.get("truth_b2"), p.get("z_b2")),
-            ("r_o at the edge [mm]", p["r_o_edge_mm"], p["std_r_o_edge_mm"], p.get("truth_r_o_edge_mm"), None),
-            ("z_o at the edge [mm]", p["z_o_edge_mm"], p["std_z_o_edge_mm"], None, None)]
+            (f"r_o at the edge (rho = {p['edge_rho_px']:.1f} px) [mm]", p["r_o_edge_mm"], p["std_r_o_edge_mm"],
+             p.get("truth_r_o_edge_mm"), None),
+            ("z_o - z_a at the edge [mm]", p["z_o_edge_mm"], p["std_z_o_edge_mm"], None, None)]
     df = pd.DataFrame(rows, columns=["quantity", "recovered", "std", "truth", "z"])
     lines += [markdown_table(df), ""]
     lines.append(f"Test for the pupil terms: {p['test_test']} (source: {p['test_source']}), statistic "
                  f"{_fmt(p['test_statistic'])}, p = {_fmt(p['test_p_value'])}; thresholds: alpha = "
                  f"{p['thresholds']['alpha']:g}, relative std of c2 <= {p['thresholds']['max_rel_std']:g}, "
                  f"3-sigma edge bound <= {p['thresholds']['min_shift_mm']:g} mm for a 'central' finding.")
+    lines.append("")
     if p.get("test_rms_no_pupil") is not None:
         lines.append(f"RMS without the pupil terms: {_fmt(p['test_rms_no_pupil'])} px.")
+    if "corr_b2_c2" in p.get("correlations", {}):
+        cc = p["correlations"].get("corr_c2", {})
+        worst = max(cc, key=lambda k: abs(cc[k])) if cc else None
+        lines.append(f"Correlation b2-c2: {p['correlations']['corr_b2_c2']:.3f}"
+                     + (f"; strongest correlation of c2 with the polynomial: {worst} ({cc[worst]:.3f})." if worst else "."))
+    if p.get("calibrator_verdict"):
+        lines.append(f"The calibrator's own verdict: {p['calibrator_verdict']}.")
     if has_fig:
         lines += ["", "![pupil shift](pupil.png)"]
     return lines

@@ -251,3 +251,76 @@ def test_wrong_image_size_is_a_one_line_error(strong):
     assert "512x512" in str(exc.value) and "1024x1024" in str(exc.value) and "\n" not in str(exc.value)
     with pytest.raises(C.CompareError, match="unknown alignment"):
         C.ray_error(strong, strong, grid=GRID, align="sideways")
+
+
+# --- held-out poses and the command line (through calib's result files) ---------------------------
+
+@pytest.fixture(scope="module")
+def result_files(strong, tmp_path_factory):
+    """A result file set as `hhcal calibrate` writes it, plus a held-out corners table."""
+    from calib.synthetic import synthetic_set
+    from calib.tables import write_table
+
+    d = tmp_path_factory.mktemp("result")
+    lens = strong.with_params(strong.params * (1 + 1e-5 * np.arange(strong.params.size)))
+    lens.fit = {"model": "ame", "rms_coord": 0.05, "std": {"cx": 0.01, "c2": 1e-4, "b2": 1e-4}}
+    poses, corners = synthetic_set(strong, 3, 11, 0.05)
+    res = corners.copy()
+    res["du"], res["dv"] = np.random.default_rng(3).normal(0, 0.05, (2, len(res)))
+    write_table(poses, d / "R.poses.csv")
+    write_table(res, d / "R.residuals.csv")
+    lm.save(lens, d / "R.toml")
+    _, held = synthetic_set(strong, 2, 12, 0.0)
+    write_table(held, d / "held.csv")
+    return d, held
+
+
+def test_held_out_poses_of_the_true_lens_reproject_exactly(strong, result_files):
+    _, held = result_files
+    h = C.held_out(strong, held)
+    assert h["n_poses"] == 2 and h["n"] == len(held)
+    assert h["rms_coord"] < 1e-6
+
+
+def test_cli_writes_the_tables_and_plots(result_files, capsys):
+    from harness.cli import main
+
+    d, _ = result_files
+    out = d / "cmp"
+    rc = main(["compare", str(d / "R.toml"), "--truth", "pancam_strong@0.25", "--out", str(out), "--grid", "32",
+               "--held-out", str(d / "held.csv")])
+    assert rc == 0
+    assert "ray error p50" in capsys.readouterr().out
+    for f in ("ray_error_bins.csv", "ray_error_map.png", "ray_error_vs_zenith.png", "reproj_error_vs_zenith.png",
+              "residuals_vs_zenith.csv", "residuals_vs_zenith.png", "residuals_sensor.png", "regions.csv",
+              "params.csv", "radial_curves.csv", "radial_curves.png", "pupil.csv", "pupil.png", "compare.json"):
+        assert (out / f"ame_{f}").stat().st_size > 0, f
+    import json
+
+    js = json.loads((out / "ame_compare.json").read_text())
+    assert js["held_out"]["n_poses"] == 2 and js["held_out"]["rms_coord"] > 0
+    assert js["params"]["cx"]["z"] == pytest.approx(js["params"]["cx"]["error"] / 0.01)
+    assert not list(out.glob(".*tmp*"))                      # no temporary files left behind
+
+
+@pytest.mark.parametrize("case", ["missing_residuals", "wrong_size", "missing_result"])
+def test_cli_bad_inputs_are_one_line_errors(result_files, tmp_path, capsys, case):
+    import shutil
+
+    from harness.cli import main
+
+    d, _ = result_files
+    res, truth = d / "R.toml", "pancam_strong@0.25"
+    if case == "missing_residuals":
+        shutil.copy(d / "R.toml", tmp_path / "R.toml")
+        shutil.copy(d / "R.poses.csv", tmp_path / "R.poses.csv")
+        res = tmp_path / "R.toml"
+    elif case == "wrong_size":
+        truth = "pancam_strong@0.5"
+    else:
+        res = tmp_path / "nothing.toml"
+    rc = main(["compare", str(res), "--truth", truth, "--out", str(tmp_path / "out"), "--grid", "32"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and err.startswith("hhcal compare: error:")
+    assert {"missing_residuals": "residuals", "wrong_size": "1024x1024", "missing_result": "nothing.toml"}[case] in err
+    assert not (tmp_path / "out").exists()
