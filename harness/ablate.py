@@ -1,0 +1,826 @@
+"""`hhcal ablate`: parameter sweeps over the study pipeline, in parallel, resumable, content-addressed.
+
+    hhcal ablate --sweep SWEEP.toml --out DIR [--workers N] [--scheduler ADDRESS] [--max-cells K]
+
+A sweep file (TOML, strict keys) names a base study and a [factors] table of lists, crossed:
+
+    name = "pupil shift vs central order"      # optional, free text (also `description`)
+    lens = "pancam_like@0.25"                  # built-in name, "name@scale" or a lens file
+    scene = "ci_small.toml"                    # scene file (relative to this file) or shipped name
+    seeds = [1, 2]                             # every cell runs once per seed (poses and noise follow it)
+    models = ["ocam", "ame"]                   # optional: study keys of harness.pipeline
+    corners = "truth"                          # any factor may also be given here as a constant
+    noise_px = 0.1
+    held_out_every = 0
+    [scene_overrides]                          # optional: dotted scene keys, fixed for every cell
+    "poses.tilt_deg" = [0.0, 40.0]
+    [calib]                                    # optional: fixed calib.calibrate options per model
+    ame = { rho_s_grid = 7 }
+    [factors]                                  # lists of levels, crossed in this order
+    shift_scale = [0.0, 1.0, 2.0]              # multiplies the truth's b2, c2
+    central_order = [4, 6]                     # polynomial order of the central fit (and AME's f_N)
+
+Factors (FACTORS below): shift_scale, central_order, ame_variant ("both", "pupil": pupil shift
+without the hyper-hemispherical polynomial, "hh": the two-region polynomial without the pupil),
+rho_s ("optimised": the calibrator's search; "fixed": at the truth's rho_s; or a number in px),
+noise_px, corners ("truth": exact projections + noise, no rendering; "seeded"; "blind"), spp,
+n_poses, distance_mm (a level is one range [lo, hi] or a list of ranges), pose_mode ("uniform"
+or "near_far"), lens, held_out_every, tilt_deg (a range).
+
+Distance and pose mode (issue 8): a uniform scene draws every board in the hull of the level's
+ranges; a near_far scene puts one board per range on each line of sight, and a single range
+[lo, hi] is split into a near and a far third in log distance ([lo, lo k], [hi / k, hi] with
+k = (hi / lo)^(1/3)), so both modes span the same distances. `distance_spread` = hi / lo over all
+ranges is the table's measure of it. With near_far, n_poses must be a multiple of the number of
+ranges.
+
+Work unit ("cell"): one factor combination at one seed. Its id is a hash of the complete study
+config (truth lens parameters, the normalised scene, every study key and calib option), so
+results are content-addressed: DIR/cells/<id>/ holds the cell's study (cell.json, summary.json
+and the pipeline's files). A cell whose summary.json exists is never recomputed, so an
+interrupted sweep continues where it stopped, and two sweeps sharing cells share the work.
+After every run DIR/results.csv (one row per cell, factors then figures, in the sweep's
+order), DIR/timings.csv (kept apart: timings differ run to run) and DIR/report.md
+(reports.ablation) are rebuilt atomically from the finished cells. Failed cells leave
+DIR/cells/<id>/error.txt, are listed in the report, retried on the next run, and make the exit
+status 1.
+
+Execution: a local process pool (--workers, default the CPU count; 1 runs in this process), or
+a Dask cluster (--scheduler tcp://host:port, dask.distributed). Workers write into DIR/cells/<id>/
+directly when they share DIR's file system; when they do not, the client writes the summary
+it gets back, so results.csv is complete either way (the per-cell detail files then stay with
+the worker). Workers run with one BLAS thread each.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import copy
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+import tomllib
+import traceback
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import lens_models as lm
+from lens_models import HhcalError
+
+CELL_VERSION = 1            # bump when a change alters what a cell computes: invalidates every cell id
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+AME_VARIANTS = {"both": {}, "pupil": {"hh": False}, "hh": {"pupil": False}}
+POSE_MODES = ("uniform", "near_far")
+CORNER_SOURCES = ("truth", "seeded", "blind")
+
+
+class SweepError(HhcalError):
+    """A sweep file that cannot be used: one line, names the key."""
+
+
+# --- factor levels: validation and canonical form -------------------------------------------------
+
+def _num(key, v, lo=None, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise SweepError(f"{key}: {v!r} is not a finite number")
+    if integer and not isinstance(v, int):
+        raise SweepError(f"{key}: {v!r} is not an integer")
+    if lo is not None and v < lo:
+        raise SweepError(f"{key}: {v!r} must be >= {lo}")
+    return int(v) if integer else float(v)
+
+
+def _choice(key, v, choices, aliases=None):
+    v = (aliases or {}).get(v, v)
+    if v not in choices:
+        raise SweepError(f"{key}: {v!r} is not one of {', '.join(map(str, choices))}")
+    return v
+
+
+def _range(key, v):
+    if not (isinstance(v, list) and len(v) == 2):
+        raise SweepError(f"{key}: {v!r} is not a [low, high] range")
+    lo, hi = (_num(key, x, lo=0) for x in v)
+    if not 0 < lo <= hi:
+        raise SweepError(f"{key}: {v!r} needs 0 < low <= high")
+    return [lo, hi]
+
+
+def _ranges(key, v):
+    """One range [lo, hi] or a list of ranges -> list of ranges."""
+    if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+        return [_range(key, r) for r in v]
+    return [_range(key, v)]
+
+
+def _rho_s(key, v):
+    if isinstance(v, str):
+        return _choice(key, v, ("optimised", "fixed"), {"optimized": "optimised"})
+    return _num(key, v, lo=1e-9)
+
+
+def _tilt(key, v):
+    if not (isinstance(v, list) and len(v) == 2):
+        raise SweepError(f"{key}: {v!r} is not a [low, high] range")
+    lo, hi = (_num(key, x, lo=0) for x in v)
+    if not lo <= hi < 90:
+        raise SweepError(f"{key}: {v!r} needs 0 <= low <= high < 90 degrees")
+    return [lo, hi]
+
+
+def _lens(key, v):
+    if not isinstance(v, str) or not v:
+        raise SweepError(f"{key}: {v!r} is not a lens name or file")
+    return v
+
+
+# factor -> checker(key, value) returning the canonical level
+FACTORS = {
+    "shift_scale": lambda k, v: _num(k, v, lo=0),
+    "central_order": lambda k, v: _num(k, v, lo=2, integer=True),
+    "ame_variant": lambda k, v: _choice(k, v, tuple(AME_VARIANTS), {"pupil_only": "pupil", "hh_only": "hh"}),
+    "rho_s": _rho_s,
+    "noise_px": lambda k, v: _num(k, v, lo=0),
+    "corners": lambda k, v: _choice(k, v, CORNER_SOURCES),
+    "spp": lambda k, v: _num(k, v, lo=1, integer=True),
+    "n_poses": lambda k, v: _num(k, v, lo=1, integer=True),
+    "distance_mm": _ranges,
+    "pose_mode": lambda k, v: _choice(k, v, POSE_MODES),
+    "lens": _lens,
+    "held_out_every": lambda k, v: _num(k, v, lo=0, integer=True),
+    "tilt_deg": _tilt,
+}
+# study keys that are constants only (not factors)
+FIXED_KEYS = {"name", "description", "scene", "seeds", "models", "compare_seeded", "scene_overrides", "calib",
+              "factors"}
+
+
+# --- the sweep -------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Sweep:
+    """A parsed sweep: base settings, constant factors and crossed factor levels."""
+
+    path: str
+    name: str
+    description: str
+    scene: object                  # scene file path (absolute) or dict
+    seeds: list
+    base: dict                     # other study keys (models, compare_seeded)
+    scene_overrides: dict
+    calib: dict
+    constants: dict                # factor -> level (given at the top level)
+    factors: dict                  # factor -> list of levels (crossed, in file order)
+
+    @property
+    def n_combinations(self) -> int:
+        return math.prod(len(v) for v in self.factors.values())
+
+
+def _resolve_file(value: str, folder: Path) -> str:
+    """A file named relative to the sweep file, if it exists there; else the value (a built-in name)."""
+    p = Path(value)
+    if not p.is_absolute() and (folder / p).exists():
+        return str((folder / p).resolve())
+    return value
+
+
+def parse_sweep(text: str, path="sweep", folder: Path | None = None) -> Sweep:
+    """A Sweep from TOML text; raises SweepError with a one-line reason."""
+    folder = Path(folder) if folder is not None else Path(".")
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(f"{path}: not valid TOML ({exc})") from None
+    unknown = sorted(set(d) - FIXED_KEYS - set(FACTORS))
+    if unknown:
+        raise SweepError(f"{path}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(FIXED_KEYS | set(FACTORS)))})")
+    try:
+        return _build_sweep(d, str(path), folder)
+    except SweepError as exc:
+        raise SweepError(f"{path}: {exc}") from None
+
+
+def _build_sweep(d: dict, path: str, folder: Path) -> Sweep:
+    for key in ("lens", "scene", "seeds"):
+        if key not in d and not (key == "lens" and "lens" in d.get("factors", {})):
+            raise SweepError(f"missing key {key!r}")
+    seeds = d["seeds"]
+    if not (isinstance(seeds, list) and seeds):
+        raise SweepError(f"seeds: {seeds!r} is not a non-empty list of integers")
+    seeds = [_num("seeds", s, lo=0, integer=True) for s in seeds]
+    if len(set(seeds)) != len(seeds):
+        raise SweepError(f"seeds: {seeds} has duplicates")
+    factors_in = d.get("factors", {})
+    if not isinstance(factors_in, dict):
+        raise SweepError("[factors] must be a table of lists")
+    factors = {}
+    for key, levels in factors_in.items():
+        if key not in FACTORS:
+            raise SweepError(f"unknown factor {key!r} (known: {', '.join(FACTORS)})")
+        if key in d:
+            raise SweepError(f"{key!r} is given both as a constant and as a factor")
+        if not (isinstance(levels, list) and levels):
+            raise SweepError(f"factors.{key}: {levels!r} is not a non-empty list of levels")
+        canon = [FACTORS[key](f"factors.{key}", v) for v in levels]
+        keys = [json.dumps(c, sort_keys=True) for c in canon]
+        if len(set(keys)) != len(keys):
+            raise SweepError(f"factors.{key}: {levels!r} has duplicate levels")
+        factors[key] = canon
+    constants = {k: FACTORS[k](k, d[k]) for k in FACTORS if k in d}
+    for key in ("scene_overrides", "calib"):
+        if not isinstance(d.get(key, {}), dict):
+            raise SweepError(f"[{key}] must be a table")
+    calib_opts = d.get("calib", {})
+    for model, opts in calib_opts.items():
+        if not isinstance(opts, dict):
+            raise SweepError(f"calib.{model} must be a table of options")
+    base = {k: d[k] for k in ("models", "compare_seeded") if k in d}
+    if "models" in base:
+        if not (isinstance(base["models"], list) and base["models"]):
+            raise SweepError(f"models: {base['models']!r} is not a non-empty list")
+        base["models"] = list(base["models"])
+    scene = d["scene"]
+    if not isinstance(scene, str):
+        raise SweepError(f"scene: {scene!r} is not a scene file name")
+    if "lens" in constants:
+        constants["lens"] = _resolve_file(constants["lens"], folder)
+    if "lens" in factors:
+        factors["lens"] = [_resolve_file(v, folder) for v in factors["lens"]]
+    for text_key in ("name", "description"):
+        if not isinstance(d.get(text_key, ""), str):
+            raise SweepError(f"{text_key} must be a string")
+    return Sweep(path=path, name=d.get("name", Path(path).stem), description=d.get("description", ""),
+                 scene=_resolve_file(scene, folder), seeds=seeds, base=base,
+                 scene_overrides=dict(d.get("scene_overrides", {})), calib=copy.deepcopy(calib_opts),
+                 constants=constants, factors=factors)
+
+
+def load_sweep(path) -> Sweep:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SweepError(f"{path}: no such sweep file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SweepError(f"{path}: cannot read ({exc})") from None
+    return parse_sweep(text, path, path.parent)
+
+
+# --- cells ----------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Cell:
+    """One factor combination at one seed: its levels, the study config and its content id."""
+
+    index: int
+    levels: dict                   # factor -> level as given (only the factors the sweep sets)
+    seed: int
+    study: dict                    # StudyConfig fields (scene as a complete dict)
+    effective: dict                # every factor's effective value, for the results table
+    id: str
+
+    def label(self) -> str:
+        parts = [f"{k}={_fmt_level(v)}" for k, v in self.levels.items()]
+        return " ".join(parts + [f"seed={self.seed}"])
+
+
+def _fmt_level(v) -> str:
+    if isinstance(v, list):
+        rs = v if v and isinstance(v[0], list) else [v]
+        return "+".join(f"{r[0]:g}-{r[1]:g}" for r in rs)
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def _log_split(lo: float, hi: float) -> list:
+    """[lo, hi] -> the near and far thirds in log distance."""
+    k = (hi / lo) ** (1.0 / 3.0)
+    return [[lo, lo * k], [hi / k, hi]]
+
+
+def _load_base_scene(sweep: Sweep) -> dict:
+    if isinstance(sweep.scene, dict):
+        return copy.deepcopy(sweep.scene)
+    from harness.scene import load_scene
+
+    return load_scene(sweep.scene).to_dict()
+
+
+def apply_pose_factors(scene: dict, levels: dict) -> dict:
+    """The scene with pose_mode, distance_mm, n_poses, spp and tilt_deg applied (see module doc)."""
+    s = copy.deepcopy(scene)
+    p = s.setdefault("poses", {})
+    old_mode = p.get("mode", "uniform")
+    mode = levels.get("pose_mode", old_mode)
+    old_ranges = p["distance_ranges_mm"] if old_mode == "near_far" else [p["distance_mm"]]
+    ranges = levels.get("distance_mm", old_ranges)
+    count = levels.get("n_poses", p.get("count"))
+    for k in ("distance_mm", "distance_ranges_mm", "lines", "count"):
+        p.pop(k, None)
+    p["mode"] = mode
+    if mode == "uniform":
+        p["distance_mm"] = [min(r[0] for r in ranges), max(r[1] for r in ranges)]
+        p["count"] = int(count)
+    else:
+        if len(ranges) == 1:
+            ranges = _log_split(*ranges[0])
+        if count % len(ranges):
+            raise SweepError(f"n_poses = {count} with pose_mode near_far and {len(ranges)} distance ranges: "
+                             "not a multiple of the number of ranges")
+        p["distance_ranges_mm"] = [list(r) for r in ranges]
+        p["lines"] = count // len(ranges)
+        p["count"] = int(count)
+    if "spp" in levels:
+        s.setdefault("render", {})["spp"] = levels["spp"]
+    if "tilt_deg" in levels:
+        p["tilt_deg"] = list(levels["tilt_deg"])
+    return s
+
+
+def _calib_options(sweep: Sweep, levels: dict, truth) -> dict:
+    """Per-model calib options: the sweep's [calib] plus the ame_variant and rho_s levels."""
+    import calib
+
+    known = {f.name for f in dataclasses.fields(calib.Options)}
+    opts = copy.deepcopy(sweep.calib)
+    ame = dict(opts.get("ame", {}))
+    variant = levels.get("ame_variant", "both")
+    for k, v in AME_VARIANTS[variant].items():
+        if k not in known:
+            raise SweepError(f"ame_variant = {variant!r} needs the calibration option {k!r}, which calib.Options "
+                             f"does not have (known: {', '.join(sorted(known))})")
+        ame[k] = v
+    rho_s = levels.get("rho_s", "optimised")
+    if rho_s == "fixed":
+        if getattr(truth, "rho_s", None) is None:
+            raise SweepError(f"rho_s = 'fixed' fixes it at the truth's rho_s, but the truth lens {truth.name!r} "
+                             "is not an ame lens: give a number in px")
+        ame["rho_s"] = float(truth.rho_s)
+    elif rho_s != "optimised":
+        ame["rho_s"] = float(rho_s)
+    if ame:
+        opts["ame"] = ame
+    for model, o in opts.items():
+        bad = sorted(set(o) - known)
+        if bad:
+            raise SweepError(f"calib.{model}: unknown calibration option {bad[0]!r} (known: {', '.join(sorted(known))})")
+    return opts
+
+
+def _effective(levels: dict, study: dict, scene: dict) -> dict:
+    """Every factor's value as the cell runs it (sweep level, constant, or the default)."""
+    p = scene["poses"]
+    ranges = p["distance_ranges_mm"] if p["mode"] == "near_far" else [p["distance_mm"]]
+    eff = {
+        "shift_scale": study["shift_scale"], "central_order": study["central_order"],
+        "ame_variant": levels.get("ame_variant", "both"), "rho_s": levels.get("rho_s", "optimised"),
+        "noise_px": study["noise_px"], "corners": study["corners"], "spp": scene["render"]["spp"],
+        "n_poses": p["count"], "distance_mm": ranges, "pose_mode": p["mode"], "lens": study["lens"],
+        "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
+    }
+    eff["distance_spread"] = max(r[1] for r in ranges) / min(r[0] for r in ranges)
+    return eff
+
+
+def _canonical(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def cell_id(study: dict) -> str:
+    """Content hash of a cell: the truth lens's parameters, the normalised scene and every study key."""
+    from harness.pipeline import StudyConfig, truth_lens
+
+    key = dict(study)
+    key["lens"] = lm.to_dict(truth_lens(StudyConfig(**_study_kwargs(study))))
+    return hashlib.sha256(_canonical({"cell_version": CELL_VERSION, "study": key}).encode()).hexdigest()[:16]
+
+
+def _study_kwargs(study: dict) -> dict:
+    kw = dict(study)
+    kw["models"] = tuple(kw["models"])
+    return kw
+
+
+def make_study(sweep: Sweep, levels: dict, seed: int, base_scene: dict) -> dict:
+    """The StudyConfig fields (as a plain dict) of one cell; validated here, before any work."""
+    from harness.pipeline import ConfigError, StudyConfig, scene_dict, truth_lens
+    from harness.scene import Scene, SceneError
+
+    allv = {**sweep.constants, **levels}
+    defaults = StudyConfig()
+    cfg = StudyConfig(lens=allv.get("lens", defaults.lens), scene=base_scene,
+                      models=tuple(sweep.base.get("models", defaults.models)),
+                      central_order=allv.get("central_order", defaults.central_order),
+                      corners=allv.get("corners", defaults.corners),
+                      compare_seeded=bool(sweep.base.get("compare_seeded", False)),
+                      noise_px=allv.get("noise_px", defaults.noise_px),
+                      held_out_every=allv.get("held_out_every", defaults.held_out_every),
+                      shift_scale=allv.get("shift_scale", defaults.shift_scale),
+                      scene_overrides=dict(sweep.scene_overrides), seed=seed)
+    try:
+        cfg.validate()
+        truth = truth_lens(cfg)
+        scene = apply_pose_factors(scene_dict(cfg), allv)
+        sc = Scene(scene, "scene")
+        observed = sc.lens_for_render(truth) if cfg.corners != "truth" else truth   # the lens the corners see
+        sc.validate(observed)
+    except (ConfigError, SceneError) as exc:
+        raise SweepError(str(exc)) from None
+    except lm.HhcalError as exc:
+        raise SweepError(f"lens {cfg.lens!r}: {exc}") from None
+    cfg.scene, cfg.scene_overrides = sc.to_dict(), {}
+    cfg.calib = _calib_options(sweep, allv, observed)
+    study = dataclasses.asdict(cfg)
+    study["models"] = list(study["models"])
+    return study
+
+
+def expand(sweep: Sweep) -> list[Cell]:
+    """Every cell of the sweep in a fixed order: factors crossed in file order, seeds innermost."""
+    base_scene = _load_base_scene(sweep)
+    names = list(sweep.factors)
+    cells = []
+    for combo in itertools.product(*(sweep.factors[n] for n in names)):
+        levels = dict(zip(names, combo))
+        for seed in sweep.seeds:
+            try:
+                study = make_study(sweep, levels, seed, base_scene)
+            except SweepError as exc:
+                where = " ".join(f"{k}={_fmt_level(v)}" for k, v in levels.items())
+                raise SweepError(f"{sweep.path}: cell {where or '(base)'}: {exc}") from None
+            eff = _effective({**sweep.constants, **levels}, study, study["scene"])
+            cells.append(Cell(len(cells), levels, seed, study, eff, cell_id(study)))
+    ids = [c.id for c in cells]
+    if len(set(ids)) != len(ids):
+        dup = next(c for c in cells if ids.count(c.id) > 1)
+        raise SweepError(f"{sweep.path}: two cells run the same study ({dup.label()}): a factor has no effect here")
+    return cells
+
+
+# --- running one cell -------------------------------------------------------------------------------
+
+def run_pipeline_cell(study: dict, cell_dir: str) -> dict:
+    """The default cell function: harness.pipeline.run_study into cell_dir; returns the summary."""
+    from harness.pipeline import StudyConfig, run_study
+
+    return run_study(StudyConfig(**_study_kwargs(study)), cell_dir, quiet=True)
+
+
+def _limit_threads():
+    for k in THREAD_ENV:
+        os.environ[k] = "1"
+
+
+def _execute(cell_fn, study: dict, cell_dir: str):
+    """Runs in the worker: ('ok', summary, seconds) or ('error', one-line reason, traceback)."""
+    _limit_threads()
+    t0 = time.perf_counter()
+    try:
+        summary = cell_fn(study, cell_dir)
+        return "ok", json.loads(_canonical(summary)), time.perf_counter() - t0
+    except Exception as exc:             # a failed cell must not stop the sweep
+        return "error", f"{type(exc).__name__}: {exc}".splitlines()[0], traceback.format_exc()
+
+
+SUMMARY = "summary.json"
+
+
+def is_done(cell_dir: Path) -> bool:
+    return (cell_dir / SUMMARY).is_file()
+
+
+def _record(cell_dir: Path, outcome) -> None:
+    """After a cell: make sure its summary is there (workers on another file system), or log the error."""
+    status = outcome[0]
+    if status == "ok":
+        if not is_done(cell_dir):
+            lm.atomic_write_text(cell_dir / SUMMARY, json.dumps(outcome[1], indent=2) + "\n")
+        (cell_dir / "error.txt").unlink(missing_ok=True)
+    else:
+        lm.atomic_write_text(cell_dir / "error.txt", f"{outcome[1]}\n\n{outcome[2]}")
+
+
+# --- executors ------------------------------------------------------------------------------------
+
+def _pool_context():
+    # spawn, not fork: the parent may hold Dr.Jit / BLAS threads, and fork copies their locks
+    return multiprocessing.get_context("spawn")
+
+
+def _with_thread_env(fn):
+    """Run fn with one BLAS thread in the environment children inherit."""
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    _limit_threads()
+    try:
+        return fn()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_local(tasks, cell_fn, workers: int, on_done):
+    """tasks: [(cell, cell_dir)]; calls on_done(cell, outcome) as cells finish."""
+    if workers <= 1:
+        for cell, d in tasks:
+            on_done(cell, _execute(cell_fn, cell.study, str(d)))
+        return
+    def start():
+        return cf.ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context())
+    pool = _with_thread_env(start)
+    try:
+        futs = {pool.submit(_execute, cell_fn, cell.study, str(d)): cell for cell, d in tasks}
+        for fut in cf.as_completed(futs):
+            on_done(futs[fut], _future_outcome(fut))
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def _future_outcome(fut):
+    try:
+        return fut.result()
+    except Exception as exc:             # the worker process died (killed, out of memory)
+        return "error", f"worker lost: {type(exc).__name__}: {exc}".splitlines()[0], ""
+
+
+def run_dask(tasks, cell_fn, scheduler, on_done):
+    """The same on a dask.distributed cluster at `scheduler` (an address, or a Client/cluster object)."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise SweepError("--scheduler needs dask[distributed] (pip install 'dask[distributed]')") from None
+    own = not isinstance(scheduler, Client)
+    try:
+        client = Client(scheduler, timeout=30) if own else scheduler
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise SweepError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+    try:
+        futs = {}
+        for cell, d in tasks:
+            f = client.submit(_execute, cell_fn, cell.study, str(d), key=f"hhcal-cell-{cell.id}", pure=False)
+            futs[f] = cell
+        for fut in as_completed(list(futs)):
+            on_done(futs[fut], _future_outcome(fut))
+    except BaseException:
+        client.cancel(list(futs))
+        raise
+    finally:
+        if own:
+            client.close()
+
+
+# --- the sweep run --------------------------------------------------------------------------------
+
+class Progress:
+    """One line per finished cell on stderr: done / total, elapsed, ETA."""
+
+    def __init__(self, total: int, already: int, enabled: bool):
+        self.total, self.done, self.ran, self.enabled = total, already, 0, enabled
+        self.t0 = time.perf_counter()
+
+    def say(self, msg: str):
+        if self.enabled:
+            print(f"hhcal ablate: {msg}", file=sys.stderr, flush=True)
+
+    def step(self, cell: Cell, outcome):
+        self.done += 1
+        self.ran += 1
+        el = time.perf_counter() - self.t0
+        left = self.total - self.done
+        eta = el / self.ran * left
+        what = f"{outcome[2]:.1f} s" if outcome[0] == "ok" else f"FAILED ({outcome[1]})"
+        self.say(f"[{self.done}/{self.total}] {cell.id} {cell.label()}: {what}; elapsed {_dur(el)}, ETA {_dur(eta)}")
+
+
+def _dur(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def run_sweep(sweep: Sweep | str | Path, out_dir, *, workers: int | None = None, scheduler=None,
+              cell_fn=run_pipeline_cell, max_cells: int | None = None, quiet: bool = False,
+              report: bool = True) -> dict:
+    """Run every unfinished cell, then rebuild results.csv, timings.csv and report.md.
+
+    Returns {"cells": N, "done": n finished, "failed": [ids], "ran": n run now, "results": DataFrame}.
+    """
+    if not isinstance(sweep, Sweep):
+        sweep = load_sweep(sweep)
+    out = Path(out_dir)
+    cells = expand(sweep)
+    cells_dir = out / "cells"
+    todo = [c for c in cells if not is_done(cells_dir / c.id)]
+    if max_cells is not None:
+        todo = todo[:max(0, int(max_cells))]
+    prog = Progress(len(cells), len(cells) - len([c for c in cells if not is_done(cells_dir / c.id)]), not quiet)
+    where = f"Dask scheduler {scheduler}" if scheduler is not None else f"{_workers(workers, len(todo))} local worker(s)"
+    prog.say(f"{len(cells)} cells ({sweep.n_combinations} combinations x {len(sweep.seeds)} seeds), "
+             f"{prog.done} already done, running {len(todo)} on {where}")
+    write_plan(sweep, cells, out)
+    tasks = []
+    for c in todo:
+        d = cells_dir / c.id
+        d.mkdir(parents=True, exist_ok=True)
+        lm.atomic_write_text(d / "cell.json", json.dumps(cell_record(c), indent=2, default=_json_default) + "\n")
+        tasks.append((c, d))
+    failed = []
+
+    def on_done(cell, outcome):
+        _record(cells_dir / cell.id, outcome)
+        if outcome[0] != "ok":
+            failed.append(cell.id)
+        prog.step(cell, outcome)
+
+    try:
+        if scheduler is not None:
+            run_dask(tasks, cell_fn, scheduler, on_done)
+        else:
+            run_local(tasks, cell_fn, _workers(workers, len(tasks)), on_done)
+    finally:                              # an interrupted sweep still leaves a table of what finished
+        results = write_results(sweep, cells, out)
+    all_failed = [c.id for c in cells if (cells_dir / c.id / "error.txt").is_file() and not is_done(cells_dir / c.id)]
+    info = {"cells": len(cells), "done": int(len(results)), "failed": all_failed, "ran": prog.ran, "results": results,
+            "seconds": time.perf_counter() - prog.t0}
+    if report:
+        from reports.ablation import write_ablation_report
+
+        info["report"] = write_ablation_report(out, sweep_info(sweep, cells, all_failed), results)
+    prog.say(f"{len(results)}/{len(cells)} cells finished ({len(all_failed)} failed); results: {out / 'results.csv'}")
+    return info
+
+
+def _workers(workers, n_tasks) -> int:
+    w = workers if workers is not None else (os.cpu_count() or 1)
+    return max(1, min(int(w), max(n_tasks, 1)))
+
+
+def cell_record(c: Cell) -> dict:
+    return {"cell_id": c.id, "cell_version": CELL_VERSION, "index": c.index, "seed": c.seed, "levels": c.levels,
+            "effective": c.effective, "study": c.study}
+
+
+def sweep_info(sweep: Sweep, cells: list, failed: list) -> dict:
+    return {"name": sweep.name, "description": sweep.description, "path": sweep.path, "seeds": sweep.seeds,
+            "factors": sweep.factors, "constants": sweep.constants, "n_cells": len(cells), "failed": failed,
+            "models": list(cells[0].study["models"]) if cells else []}
+
+
+def write_plan(sweep: Sweep, cells: list, out: Path) -> None:
+    """DIR/plan.csv: every cell of the sweep with its id and levels (what the sweep will run)."""
+    rows = [{"cell_id": c.id, "seed": c.seed, **{k: _fmt_level(v) for k, v in c.levels.items()}} for c in cells]
+    out.mkdir(parents=True, exist_ok=True)
+    lm.atomic_write_text(out / "plan.csv", pd.DataFrame(rows).to_csv(index=False))
+
+
+# --- results -----------------------------------------------------------------------------------------
+
+RAY_KEYS = ("angle_p50_deg", "angle_p95_deg", "angle_max_deg", "angle_nf_p95_deg", "angle_hf_p95_deg",
+            "reproj_1m_p95_px", "reproj_10m_p95_px", "ray_dist_p95_mm")
+PUPIL_KEYS = ("c2", "std_c2", "rel_std_c2", "b2", "std_b2", "truth_c2", "truth_b2", "z_c2", "z_b2", "r_o_edge_mm",
+              "std_r_o_edge_mm", "truth_r_o_edge_mm", "test_test", "test_statistic", "test_p_value",
+              "test_rms_no_pupil", "verdict")
+TOP_SKIP = {"central_label", "ame_label", "rms_convention"}
+
+
+def _scalar(v) -> bool:
+    return v is None or isinstance(v, (bool, int, float, str))
+
+
+def summary_row(s: dict) -> dict:
+    """The figures of one summary.json as flat columns (labels of the summary's models as suffixes)."""
+    row = {k: v for k, v in s.items() if k not in TOP_SKIP and _scalar(v) and not isinstance(v, str)}
+    for label in s.get("models", {}):
+        reg = (s.get("regions") or {}).get(label, {})
+        for region in ("NF", "HF"):
+            if region in reg:
+                row[f"rms_{region.lower()}_{label}"] = reg[region].get("rms_coord")
+        t1 = (s.get("table1") or {}).get(label, {})
+        if "rms_coord" in t1:
+            row[f"rms_{label}"] = t1["rms_coord"]
+        ray = (s.get("ray_error") or {}).get(label, {})
+        for k in RAY_KEYS:
+            if k in ray:
+                row[f"{k}_{label}"] = ray[k]
+        held = (s.get("held_out") or {}).get(label, {})
+        if "rms_coord" in held:
+            row[f"held_out_rms_{label}"] = held["rms_coord"]
+        fit = (s.get("fit") or {}).get(label, {})
+        for k in ("converged", "iterations", "rho_s"):
+            if k in fit:
+                row[f"fit_{k}_{label}"] = fit[k]
+    pupil = s.get("pupil") or {}
+    for k in PUPIL_KEYS:
+        if k in pupil and _scalar(pupil[k]):
+            row[f"pupil_{k}"] = pupil[k]
+    return row
+
+
+def factor_columns(c: Cell) -> dict:
+    e = c.effective
+    row = {"cell_id": c.id, "seed": c.seed}
+    for k in FACTORS:
+        v = e[k]
+        row[k] = _fmt_level(v) if k in ("distance_mm", "tilt_deg") else v
+    row["distance_spread"] = e["distance_spread"]
+    return row
+
+
+def read_summary(cell_dir: Path) -> dict | None:
+    try:
+        return json.loads((cell_dir / SUMMARY).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def write_results(sweep: Sweep, cells: list, out: Path) -> pd.DataFrame:
+    """results.csv and timings.csv from every finished cell, in the sweep's order (atomic)."""
+    rows, times = [], []
+    for c in cells:
+        s = read_summary(out / "cells" / c.id)
+        if s is None:
+            continue
+        rows.append({**factor_columns(c), **summary_row(s)})
+        times.append({"cell_id": c.id, **{k: v for k, v in (s.get("timings") or {}).items() if _scalar(v)}})
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    df = pd.DataFrame(rows, columns=cols or ["cell_id", "seed", *FACTORS])
+    out.mkdir(parents=True, exist_ok=True)
+    lm.atomic_write_text(out / "results.csv", df.to_csv(index=False))
+    lm.atomic_write_text(out / "timings.csv", pd.DataFrame(times).to_csv(index=False))
+    return df
+
+
+def clean_orphans(sweep: Sweep, out: Path) -> list:
+    """Cell folders in DIR/cells that this sweep does not use (kept by default: other sweeps may)."""
+    ids = {c.id for c in expand(sweep)}
+    d = out / "cells"
+    return sorted(p.name for p in d.iterdir() if p.is_dir() and p.name not in ids) if d.is_dir() else []
+
+
+# --- command line --------------------------------------------------------------------------------
+
+def add_arguments(p) -> None:
+    p.add_argument("--sweep", required=True, help="sweep file (TOML; see harness/ablate.py)")
+    p.add_argument("--out", required=True, help="output folder: cells/, results.csv, timings.csv, report.md")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count; 1: no pool)")
+    p.add_argument("--scheduler", default=None, help="run on a Dask cluster at this address (tcp://host:port)")
+    p.add_argument("--max-cells", type=int, default=None, help="run at most this many unfinished cells, then stop")
+    p.add_argument("--dry-run", action="store_true", help="list the cells and which are done; run nothing")
+    p.add_argument("--prune", action="store_true", help="delete cell folders in OUT/cells this sweep does not use")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def run(args) -> int:
+    if args.workers is not None and args.workers < 1:
+        raise SweepError(f"--workers {args.workers}: must be at least 1")
+    if args.workers is not None and args.scheduler is not None:
+        raise SweepError("--workers and --scheduler exclude each other (the cluster has its own workers)")
+    sweep = load_sweep(args.sweep)
+    out = Path(args.out)
+    if args.dry_run:
+        cells = expand(sweep)
+        for c in cells:
+            print(f"{c.id}  {'done' if is_done(out / 'cells' / c.id) else 'todo'}  {c.label()}")
+        print(f"{len(cells)} cells")
+        return 0
+    if args.prune:
+        for name in clean_orphans(sweep, out):
+            shutil.rmtree(out / "cells" / name)
+            print(f"removed {out / 'cells' / name}", file=sys.stderr)
+    info = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler, max_cells=args.max_cells,
+                     quiet=args.quiet)
+    for line in (info.get("report") or {}).get("headline", []):
+        print(line)
+    print(f"report: {out / 'report.md'}")
+    return 1 if info["failed"] else 0
+
+
+if __name__ == "__main__":
+    from harness.cli import main
+
+    sys.exit(main(["ablate", *sys.argv[1:]]))

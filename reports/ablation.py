@@ -1,0 +1,306 @@
+"""The ablation report: figures and report.md from a sweep's results table (harness.ablate).
+
+    write_ablation_report(out_dir, info, results_df) -> {"headline": [...], "crossings": [...], ...}
+
+Every number comes from results.csv (one row per cell and seed). Means and sample standard
+deviations are over seeds, per combination of the factors that vary in the sweep; they are
+written as DIR/aggregate.csv. Figures (PNG beside the tables):
+
+- rms_vs_<factor>.png: residual RMS per coordinate of each model against shift_scale,
+  central_order, noise_px, n_poses, spp (those that vary), with the corner noise as a line;
+- ray_error_vs_<factor>.png: p95 angular ray error of each model (after frame alignment);
+- observability.png: the relative standard deviation of c2 and the pupil test's p-value
+  against the distance spread (hi / lo), per pose mode, when those factors vary.
+
+The shift at which the central model's error exceeds the detector noise: for each
+combination of the other factors, the mean central residual RMS (per coordinate) against
+shift_scale, linearly interpolated where it first rises above the noise level. The noise
+level is noise_px for corners = "truth" (the Gaussian sigma added per coordinate), and
+otherwise the mean AME residual RMS of the same combination (AME is the truth's family, so
+its residual is the detector's noise floor). When the central residual is already above the
+noise at the smallest shift (the central polynomial cannot fit the two-region lens even
+without a pupil shift) the crossing is reported as "<= smallest shift", and when it never
+rises above it as "> largest shift". Note: a central fit's residual also sits below the
+noise by the fitted fraction sqrt(1 - p/m) even when it fits perfectly.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import lens_models as lm
+from reports import plots
+from reports.plots import plt
+
+FACTORS = ("lens", "shift_scale", "central_order", "ame_variant", "rho_s", "noise_px", "corners", "spp", "n_poses",
+           "distance_mm", "pose_mode", "held_out_every", "tilt_deg")
+NUMERIC_X = ("shift_scale", "central_order", "noise_px", "n_poses", "spp")
+MAX_LINES = 8
+MAX_TABLE_ROWS = 60
+
+
+def varying(df: pd.DataFrame, exclude=()) -> list[str]:
+    """Factor columns with more than one level in the table (sweep order)."""
+    return [f for f in FACTORS if f in df and f not in exclude and df[f].nunique(dropna=False) > 1]
+
+
+def aggregate(df: pd.DataFrame) -> pd.DataFrame:
+    """Mean, std and count over seeds per combination of the varying factors (numeric columns)."""
+    keys = varying(df)
+    num = [c for c in df.columns if c not in FACTORS and c not in ("cell_id", "seed", "distance_spread")
+           and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])]
+    if not len(df):
+        return pd.DataFrame()
+    g = df.groupby(keys, sort=False, dropna=False) if keys else df.groupby(np.zeros(len(df)), sort=False)
+    mean = g[num].mean()
+    std = g[num].std(ddof=1).add_suffix("_std")
+    out = pd.concat([mean, std], axis=1)
+    out.insert(0, "n_seeds", g.size())
+    if "distance_spread" in df:
+        out.insert(0, "distance_spread", g["distance_spread"].first())
+    return out.reset_index() if keys else out.reset_index(drop=True)
+
+
+def _labels(df: pd.DataFrame, models) -> list[str]:
+    return [m for m in models if f"rms_{m}" in df.columns]
+
+
+# --- the crossing shift ---------------------------------------------------------------------------
+
+def _interp_crossing(x: np.ndarray, y: np.ndarray, level: float):
+    """(value, status): the first x where y rises above level, linear between the bracketing levels."""
+    above = y > level
+    if above[0]:
+        return float(x[0]), "already above at the smallest shift"
+    k = np.flatnonzero(above)
+    if not k.size:
+        return math.nan, "not reached"
+    i = int(k[0])
+    x0, x1, y0, y1 = x[i - 1], x[i], y[i - 1], y[i]
+    return float(x0 + (level - y0) * (x1 - x0) / (y1 - y0)), "crossed"
+
+
+def crossing_shifts(df: pd.DataFrame) -> list[dict]:
+    """The shift scale where the mean central residual first exceeds the noise, per other-factor group."""
+    if "shift_scale" not in df or df["shift_scale"].nunique() < 2 or "rms_central" not in df:
+        return []
+    others = varying(df, exclude=("shift_scale",))
+    groups = df.groupby(others, sort=False, dropna=False) if others else [((), df)]
+    out = []
+    for key, g in groups:
+        key = key if isinstance(key, tuple) else (key,)
+        m = g.groupby("shift_scale", sort=True)[["rms_central", "rms_ame", "noise_px"]].mean()
+        truth_corners = (g["corners"] == "truth").all() if "corners" in g else False
+        noise = float(g["noise_px"].iloc[0]) if truth_corners and g["noise_px"].iloc[0] > 0 else float(m["rms_ame"].mean())
+        source = "noise_px" if truth_corners and g["noise_px"].iloc[0] > 0 else "mean AME residual"
+        x, y = m.index.to_numpy(float), m["rms_central"].to_numpy(float)
+        value, status = _interp_crossing(x, y, noise)
+        out.append({**dict(zip(others, key)), "noise_level_px": noise, "noise_source": source,
+                    "rms_central_at_min_shift": float(y[0]), "rms_central_at_max_shift": float(y[-1]),
+                    "crossing_shift": value, "status": status,
+                    "monotonic": bool(np.all(np.diff(y) > 0))})
+    return out
+
+
+# --- figures --------------------------------------------------------------------------------------
+
+def _line_groups(agg: pd.DataFrame, x: str, df: pd.DataFrame):
+    """(group columns, list of (label, frame)) for lines against x; caps the count at MAX_LINES."""
+    others = varying(df, exclude=(x,))
+    while others and agg.groupby(others, sort=False, dropna=False).ngroups > MAX_LINES:
+        others = others[:-1]
+    if not others:
+        return others, [("", agg)]
+    items = []
+    for key, g in agg.groupby(others, sort=False, dropna=False):
+        key = key if isinstance(key, tuple) else (key,)
+        items.append((", ".join(f"{k}={v}" for k, v in zip(others, key)), g))
+    return others, items
+
+
+def _mean_over(agg: pd.DataFrame, x: str, cols: list) -> pd.DataFrame:
+    """Mean (and root-mean-square of the per-cell std) over rows sharing x."""
+    g = agg.groupby(x, sort=True)
+    m = g[cols].mean()
+    for c in cols:
+        if f"{c}_std" in agg:
+            m[f"{c}_std"] = np.sqrt(g[f"{c}_std"].apply(lambda s: np.nanmean(np.square(s)) if s.notna().any()
+                                                         else np.nan))
+    return m
+
+
+def metric_vs(df: pd.DataFrame, agg: pd.DataFrame, x: str, metrics: dict, path, ylabel: str, title: str,
+              hline=None, logy=False) -> str | None:
+    """metrics: {column: model label}; one line per metric and per combination of the other factors."""
+    metrics = {c: lb for c, lb in metrics.items() if c in agg}
+    if not metrics:
+        return None
+    others, items = _line_groups(agg, x, df)
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    styles = ["-", "--", ":", "-."]
+    for j, (glabel, g) in enumerate(items):
+        m = _mean_over(g, x, list(metrics))
+        for i, (col, lb) in enumerate(metrics.items()):
+            err = m.get(f"{col}_std")
+            ax.errorbar(m.index, m[col], yerr=None if err is None else err.fillna(0), marker="o", ms=4, capsize=3,
+                        color=plots.color(lb, i), ls=styles[j % len(styles)], alpha=0.9,
+                        label=f"{lb}" + (f" ({glabel})" if glabel else ""))
+    if hline is not None:
+        ax.axhline(hline[0], color="0.3", ls=":", lw=1, label=hline[1])
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(x)
+    ax.set_ylabel(ylabel)
+    averaged = [f for f in varying(df, exclude=(x,)) if f not in others]
+    ax.set_title(title + (f"\n(mean over {', '.join(averaged)})" if averaged else ""), fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    plots.save(fig, path)
+    return Path(path).name
+
+
+def observability_plot(df: pd.DataFrame, agg: pd.DataFrame, path) -> str | None:
+    """rel std of c2 and the pupil test's p-value against the distance spread, per pose mode."""
+    if "pupil_rel_std_c2" not in agg or not ({"distance_mm", "pose_mode"} & set(varying(df))):
+        return None
+    others, items = _line_groups(agg, "distance_spread", df)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for j, (glabel, g) in enumerate(items):
+        m = _mean_over(g, "distance_spread", ["pupil_rel_std_c2", "pupil_test_p_value"])
+        axes[0].plot(m.index, m["pupil_rel_std_c2"], marker="o", label=glabel or "all", color=plots.color("", j))
+        if "pupil_test_p_value" in m and m["pupil_test_p_value"].notna().any():
+            axes[1].plot(m.index, m["pupil_test_p_value"].clip(lower=1e-300), marker="o", label=glabel or "all",
+                         color=plots.color("", j))
+    axes[0].set_ylabel("std(c2) / |c2| (mean over seeds)")
+    axes[1].set_ylabel("p-value of the 'no pupil' test (mean over seeds)")
+    axes[1].axhline(0.01, color="0.3", ls=":", lw=1, label="alpha = 0.01")
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("distance spread: farthest / nearest board distance")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle("Pupil observability against the distance spread of the boards", fontsize=10)
+    fig.tight_layout()
+    plots.save(fig, path)
+    return Path(path).name
+
+
+def figures(df: pd.DataFrame, agg: pd.DataFrame, out: Path, models) -> dict:
+    """{caption: file} for every figure the table supports."""
+    labels = _labels(df, models)
+    figs = {}
+    noise = df["noise_px"].iloc[0] if "noise_px" in df and df["noise_px"].nunique() == 1 else None
+    truth = "corners" in df and (df["corners"] == "truth").all()
+    hline = (float(noise), f"corner noise {noise:g} px") if truth and noise else None
+    for x in NUMERIC_X:
+        if x not in varying(df):
+            continue
+        f = metric_vs(df, agg, x, {f"rms_{m}": m for m in labels}, out / f"rms_vs_{x}.png",
+                      "residual RMS per coordinate [px]", f"Residual RMS against {x}",
+                      hline=None if x == "noise_px" else hline)
+        if f:
+            figs[f"Residual RMS against {x}"] = f
+        f = metric_vs(df, agg, x, {f"angle_p95_deg_{m}": m for m in labels}, out / f"ray_error_vs_{x}.png",
+                      "ray angular error p95 [deg]", f"Ray error (p95 over the field) against {x}", logy=True)
+        if f:
+            figs[f"Ray error against {x}"] = f
+    f = observability_plot(df, agg, out / "observability.png")
+    if f:
+        figs["Pupil observability against the distance spread"] = f
+    return figs
+
+
+# --- report.md ------------------------------------------------------------------------------------
+
+def _fmt(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return "nan" if not np.isfinite(v) else f"{v:.4g}"
+    return str(v)
+
+
+def md_table(df: pd.DataFrame, cols: list) -> list[str]:
+    cols = [c for c in cols if c in df]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in df[cols].itertuples(index=False)]
+    return lines
+
+
+def _crossing_text(c: dict) -> str:
+    where = ", ".join(f"{k}={v}" for k, v in c.items() if k in FACTORS) or "all cells"
+    lvl = f"{c['noise_level_px']:.3g} px ({c['noise_source']})"
+    if c["status"] == "crossed":
+        return f"{where}: central residual exceeds the noise {lvl} at shift scale {c['crossing_shift']:.3g}"
+    if c["status"].startswith("already"):
+        return (f"{where}: central residual already above the noise {lvl} at shift scale {c['crossing_shift']:g} "
+                f"({c['rms_central_at_min_shift']:.3g} px): crossing <= {c['crossing_shift']:g}")
+    return f"{where}: central residual stays below the noise {lvl} up to the largest shift ({c['rms_central_at_max_shift']:.3g} px)"
+
+
+def render_markdown(info: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: list, figs: dict) -> str:
+    labels = _labels(df, info.get("models", []))
+    L = [f"# Ablation: {info['name']}", ""]
+    if info.get("description"):
+        L += [info["description"], ""]
+    L += [f"Sweep file: `{info['path']}`. {len(df)} of {info['n_cells']} cells finished "
+          f"({len(info['failed'])} failed), seeds {info['seeds']}.", ""]
+    L += ["## Factors", ""]
+    for k, v in info["factors"].items():
+        L.append(f"- {k}: {', '.join(map(str, v))}")
+    for k, v in info["constants"].items():
+        L.append(f"- {k} = {v} (constant)")
+    L.append("")
+    if crossings:
+        L += ["## Where the central model stops being good enough", "",
+              "Shift scale (multiplier of the truth's b2, c2) at which the mean central residual RMS per "
+              "coordinate first exceeds the detector noise (linear interpolation between sweep levels):", ""]
+        L += [f"- {_crossing_text(c)}" for c in crossings]
+        mono = [c for c in crossings if not c["monotonic"]]
+        L += ["", f"The central residual grows monotonically with the shift in {len(crossings) - len(mono)} of "
+              f"{len(crossings)} groups.", ""]
+    cols = varying(df) + ["n_seeds"] + [f"rms_{m}" for m in labels] + ["improvement_percent"] + \
+        [f"angle_p95_deg_{m}" for m in labels] + [f"reproj_10m_p95_px_{m}" for m in labels] + \
+        ["pupil_rel_std_c2", "pupil_test_p_value"]
+    if len(agg):
+        L += ["## Results (mean over seeds)", "",
+              "RMS per coordinate, sqrt(mean(du^2 + dv^2) / 2) px; ray error after best-fit frame alignment; "
+              "every cell and seed in results.csv, means and stds in aggregate.csv.", ""]
+        L += md_table(agg.head(MAX_TABLE_ROWS), cols)
+        if len(agg) > MAX_TABLE_ROWS:
+            L.append(f"\n({len(agg) - MAX_TABLE_ROWS} more rows in aggregate.csv)")
+        L.append("")
+    if "pupil_verdict" in df:
+        L += ["## Pupil verdicts", ""]
+        vc = df.groupby(varying(df) or (lambda _: "all"), sort=False, dropna=False)["pupil_verdict"] \
+            .agg(lambda s: ", ".join(f"{k} x{n}" for k, n in s.value_counts().sort_index().items()))
+        L += [f"- {k}: {v}" for k, v in vc.items()] + [""]
+    if figs:
+        L += ["## Figures", ""]
+        for cap, f in figs.items():
+            L += [f"**{cap}**", "", f"![{cap}]({f})", ""]
+    if info["failed"]:
+        L += ["## Failed cells", "", "Each has DIR/cells/<id>/error.txt; they are retried on the next run.", ""]
+        L += [f"- {i}" for i in info["failed"]] + [""]
+    return "\n".join(L) + "\n"
+
+
+def headline(crossings: list, df: pd.DataFrame, info: dict) -> list[str]:
+    out = [f"{len(df)}/{info['n_cells']} cells finished, {len(info['failed'])} failed"]
+    out += [_crossing_text(c) for c in crossings]
+    return out
+
+
+def write_ablation_report(out_dir, info: dict, df: pd.DataFrame) -> dict:
+    """aggregate.csv, crossing.csv, the figures and report.md; returns the key numbers."""
+    out = Path(out_dir)
+    agg = aggregate(df)
+    lm.atomic_write_text(out / "aggregate.csv", agg.to_csv(index=False))
+    crossings = crossing_shifts(df)
+    lm.atomic_write_text(out / "crossing.csv", pd.DataFrame(crossings).to_csv(index=False))
+    figs = figures(df, agg, out, info.get("models", [])) if len(df) else {}
+    lm.atomic_write_text(out / "report.md", render_markdown(info, df, agg, crossings, figs))
+    return {"headline": headline(crossings, df, info), "crossings": crossings, "figures": list(figs.values())}

@@ -1,0 +1,239 @@
+"""hhcal ablate: sweep parsing, cell ids, resume, executors (local pool, Dask) and the real pipeline.
+
+Fast parts use an injected cell function (toy_cell: a deterministic stand-in for the study);
+the end-to-end checks run harness.pipeline with corners = "truth" (exact projections plus
+Gaussian noise, no rendering) on a lens scaled to 512 px with few poses.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import lens_models as lm
+from harness import ablate
+from harness.cli import main as hhcal
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "scenes" / "ci_small.toml"
+
+
+def sweep_text(factors: str, extra: str = "", seeds="[1, 2]") -> str:
+    return (f'lens = "pancam_like@0.25"\nscene = "{SCENE}"\nseeds = {seeds}\ncorners = "truth"\n'
+            f'noise_px = 0.1\nheld_out_every = 0\n{extra}\n[factors]\n{factors}\n')
+
+
+def parse(text, folder=None):
+    return ablate.parse_sweep(text, "test.toml", folder or ROOT)
+
+
+# --- a deterministic stand-in for the study (importable by spawned and Dask workers) -------------
+
+def toy_cell(study: dict, cell_dir: str) -> dict:
+    """A summary whose figures follow from the study; leaves a marker per call (to count runs)."""
+    d = Path(cell_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / "calls.txt", "a") as fh:
+        fh.write("call\n")
+    marker = d.parent / "crashed_once"
+    if study["seed"] == 13 and not marker.exists():     # a worker that dies mid-cell, once per sweep folder
+        marker.write_text("")
+        os._exit(3)
+    s, n = study["shift_scale"], study["noise_px"]
+    rng = np.random.default_rng(study["seed"])
+    summary = {"models": {"ocam": "ocam", "ame": "ame"}, "central_label": "ocam", "ame_label": "ame",
+               "rms_central": n * (1 + s * s) + 0.001 * rng.random(), "rms_ame": n + 0.001 * rng.random(),
+               "table1": {"ocam": {"rms_coord": n * (1 + s * s)}, "ame": {"rms_coord": n}},
+               "ray_error": {"ocam": {"angle_p95_deg": 0.01 * (1 + s)}, "ame": {"angle_p95_deg": 0.01}},
+               "timings": {"total_s": float(rng.random())}}
+    summary["improvement_percent"] = 100 * (1 - summary["rms_ame"] / summary["rms_central"])
+    lm.atomic_write_text(d / "summary.json", json.dumps(summary))
+    return summary
+
+
+def calls(out: Path) -> int:
+    return sum(len((p / "calls.txt").read_text().splitlines()) for p in (out / "cells").iterdir()
+               if (p / "calls.txt").exists())
+
+
+TOY = sweep_text("shift_scale = [0.0, 1.0, 2.0]\ncentral_order = [3, 4]")
+
+
+# --- parsing --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, why", [
+    (TOY + "bogus = 1\n", "unknown factor 'bogus'"),
+    ("colour = 1\n" + TOY, "unknown key 'colour'"),
+    (sweep_text("shift_scale = []"), "not a non-empty list"),
+    (sweep_text("shift_scale = [1, 1.0]"), "duplicate levels"),
+    (sweep_text("shift_scale = [-1.0]"), "must be >= 0"),
+    (sweep_text("central_order = [4.5]"), "not an integer"),
+    (sweep_text("ame_variant = ['pupils']"), "is not one of"),
+    (sweep_text("rho_s = ['sometimes']"), "is not one of"),
+    (sweep_text("distance_mm = [[600.0]]"), "not a [low, high] range"),
+    (sweep_text("noise_px = [0.2]"), "both as a constant and as a factor"),
+    (sweep_text("shift_scale = [1.0]", seeds="[]"), "seeds"),
+    (sweep_text("shift_scale = [1.0]", seeds="[1, 1]"), "duplicates"),
+    (sweep_text("n_poses = [9]\npose_mode = ['near_far']"), "not a multiple"),
+    (sweep_text("n_poses = [8]", extra='[calib]\name = { colour = 1 }'), "unknown calibration option 'colour'"),
+    (sweep_text("shift_scale = [1.0]").replace("seeds", "seedz"), "unknown key 'seedz'"),
+    ("lens = 'x'\nscene = 'y'\nseeds = [1\n", "not valid TOML"),
+])
+def test_bad_sweeps_rejected_with_one_line(text, why):
+    with pytest.raises(ablate.SweepError) as e:
+        ablate.expand(parse(text))
+    msg = str(e.value)
+    assert why in msg and "\n" not in msg, msg
+
+
+def test_bad_sweep_on_the_command_line(tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text(sweep_text("shift_scale = ['big']"))
+    assert hhcal(["ablate", "--sweep", str(p), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "shift_scale" in err and "not a finite number" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_pose_factors_near_far_and_uniform():
+    sw = parse(sweep_text("pose_mode = ['uniform', 'near_far']\ndistance_mm = [[500.0, 4000.0], "
+                          "[[400.0, 700.0], [3000.0, 6000.0]]]\nn_poses = [12]", seeds="[1]"))
+    cells = ablate.expand(sw)
+    p = [c.study["scene"]["poses"] for c in cells]
+    assert p[0]["mode"] == "uniform" and p[0]["distance_mm"] == [500.0, 4000.0] and p[0]["count"] == 12
+    assert p[1]["distance_mm"] == [400.0, 6000.0]                         # the hull of the ranges
+    lo, hi = p[2]["distance_ranges_mm"]                                   # [500, 4000] split in log thirds
+    assert p[2]["lines"] == 6 and lo[0] == 500.0 and hi[1] == 4000.0
+    assert np.isclose(lo[1], 1000.0) and np.isclose(hi[0], 2000.0)
+    assert p[3]["distance_ranges_mm"] == [[400.0, 700.0], [3000.0, 6000.0]] and p[3]["count"] == 12
+    assert [c.effective["distance_spread"] for c in cells] == [8.0, 15.0, 8.0, 15.0]
+
+
+def test_rho_s_fixed_is_the_truth_value_and_number_is_used():
+    sw = parse(sweep_text("rho_s = ['optimised', 'fixed', 150.0]", seeds="[1]"))
+    c = ablate.expand(sw)
+    assert "rho_s" not in c[0].study["calib"].get("ame", {})
+    assert c[1].study["calib"]["ame"]["rho_s"] == lm.resolve("pancam_like@0.25").rho_s
+    assert c[2].study["calib"]["ame"]["rho_s"] == 150.0
+
+
+# --- cell ids -------------------------------------------------------------------------------------
+
+def test_cell_ids_are_content_addressed(tmp_path):
+    a = ablate.expand(parse(TOY))
+    assert [c.id for c in a] == [c.id for c in ablate.expand(parse(TOY))]
+    assert len({c.id for c in a}) == len(a) == 12
+    assert [c.id for c in ablate.expand(parse(TOY.replace("[0.0, 1.0, 2.0]", "[0, 1, 2]")))] == [c.id for c in a]
+    shutil.copy(SCENE, tmp_path / "moved.toml")                 # the same scene elsewhere: same cells
+    moved = ablate.expand(parse(TOY.replace(str(SCENE), "moved.toml"), tmp_path))
+    assert [c.id for c in moved] == [c.id for c in a]
+    (tmp_path / "moved.toml").write_text(SCENE.read_text().replace("square_mm = 100.0", "square_mm = 90.0"))
+    changed = ablate.expand(parse(TOY.replace(str(SCENE), "moved.toml"), tmp_path))
+    assert not {c.id for c in changed} & {c.id for c in a}
+    assert a[0].seed == 1 and a[1].seed == 2 and a[0].levels == a[1].levels   # seeds innermost
+
+
+# --- resume and executors (toy cells) --------------------------------------------------------------
+
+def test_interrupted_sweep_resumes_to_the_same_table(tmp_path):
+    sw = parse(TOY)
+    full = ablate.run_sweep(sw, tmp_path / "full", workers=1, cell_fn=toy_cell, quiet=True, report=False)
+    assert full["done"] == 12 and calls(tmp_path / "full") == 12
+    part = ablate.run_sweep(sw, tmp_path / "part", workers=1, cell_fn=toy_cell, max_cells=5, quiet=True, report=False)
+    assert part["done"] == 5 and len(pd.read_csv(tmp_path / "part" / "results.csv")) == 5
+    rest = ablate.run_sweep(sw, tmp_path / "part", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    assert rest["ran"] == 7 and calls(tmp_path / "part") == 12           # finished cells never recomputed
+    again = ablate.run_sweep(sw, tmp_path / "part", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    assert again["ran"] == 0
+    assert (tmp_path / "full" / "results.csv").read_bytes() == (tmp_path / "part" / "results.csv").read_bytes()
+
+
+def test_killed_worker_fails_its_cell_then_resume_completes(tmp_path):
+    sw = parse(sweep_text("shift_scale = [0.0, 1.0]", seeds="[12, 13]"))
+    first = ablate.run_sweep(sw, tmp_path / "o", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    assert first["failed"] and first["done"] < 4
+    for cid in first["failed"]:
+        assert (tmp_path / "o" / "cells" / cid / "error.txt").exists()
+    second = ablate.run_sweep(sw, tmp_path / "o", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    assert second["done"] == 4 and not second["failed"]
+    ref = ablate.run_sweep(sw, tmp_path / "ref", workers=1, cell_fn=_no_crash_cell, quiet=True, report=False)
+    assert ref["done"] == 4
+    assert (tmp_path / "o" / "results.csv").read_bytes() == (tmp_path / "ref" / "results.csv").read_bytes()
+
+
+def _no_crash_cell(study, cell_dir):
+    Path(cell_dir).mkdir(parents=True, exist_ok=True)
+    (Path(cell_dir).parent / "crashed_once").write_text("")
+    return toy_cell(study, cell_dir)
+
+
+def test_results_table_is_tidy_and_timings_are_apart(tmp_path):
+    ablate.run_sweep(parse(TOY), tmp_path, workers=1, cell_fn=toy_cell, quiet=True)
+    df = pd.read_csv(tmp_path / "results.csv")
+    assert len(df) == 12 and df["cell_id"].is_unique
+    for col in (*ablate.FACTORS, "seed", "rms_central", "rms_ame", "angle_p95_deg_ocam", "angle_p95_deg_ame"):
+        assert col in df, col
+    assert not [c for c in df if "total_s" in c or "timing" in c]
+    assert len(pd.read_csv(tmp_path / "timings.csv")) == 12
+    assert "shift_scale" in (tmp_path / "report.md").read_text()
+    assert (tmp_path / "rms_vs_shift_scale.png").stat().st_size > 1000
+
+
+# --- the real pipeline ---------------------------------------------------------------------------
+
+def central_truth_lens(path: Path) -> str:
+    """pancam_strong at 512 px without the hyper-hemispherical polynomial: its only non-centrality is
+    the pupil shift, so at shift scale 0 it is exactly a central ocam lens of order 4."""
+    d = lm.to_dict(lm.resolve("pancam_strong@0.25"))
+    d["ame"]["hh"] = [0.0, 0.0]
+    d["name"] = "pancam_strong@0.25 single polynomial"
+    lm.save(lm.from_dict(d), path)
+    return str(path)
+
+
+FAST = ("[calib]\name = { rho_s = %s, nested = false }\n[scene_overrides]\n\"poses.count\" = 12\n"
+        "\"poses.distance_mm\" = [400.0, 3000.0]\n")
+
+
+@pytest.fixture(scope="module")
+def shift_sweep(tmp_path_factory):
+    """One real sweep, shift scale 0..4 with 0.1 px noise, run once for the checks below."""
+    tmp = tmp_path_factory.mktemp("shift")
+    lens = central_truth_lens(tmp / "lens.toml")
+    rho_s = lm.load(lens).rho_s
+    text = sweep_text("shift_scale = [0.0, 1.0, 2.0, 4.0]", FAST % rho_s, seeds="[5]").replace(
+        '"pancam_like@0.25"', f'"{lens}"')
+    sw = parse(text, tmp)
+    info = ablate.run_sweep(sw, tmp / "out", workers=2, quiet=True)
+    return sw, tmp, info
+
+
+def test_pipeline_shift_zero_matches_central_and_central_error_grows(shift_sweep):
+    sw, tmp, info = shift_sweep
+    assert info["done"] == 4 and not info["failed"]
+    df = pd.read_csv(tmp / "out" / "results.csv").sort_values("shift_scale")
+    noise = 0.1
+    s0 = df.iloc[0]
+    # truth central at shift 0: both fits reach the noise (per coordinate, less the fitted fraction)
+    assert 0.8 * noise < s0["rms_ame"] < 1.05 * noise and 0.8 * noise < s0["rms_central"] < 1.05 * noise
+    assert abs(s0["rms_central"] - s0["rms_ame"]) < 0.05 * noise
+    rc = df["rms_central"].to_numpy()
+    assert np.all(np.diff(rc) > 0), rc                                   # grows with the shift
+    assert rc[-1] > 1.5 * noise                                          # and leaves the noise behind
+    assert np.all(df["rms_ame"] < 1.05 * noise)                          # AME stays at the noise
+    c = info["report"]["crossings"]
+    assert len(c) == 1 and c[0]["status"] == "crossed" and 0 < c[0]["crossing_shift"] < 4
+
+
+def test_dask_local_cluster_matches_local_pool(shift_sweep, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    sw, tmp, info = shift_sweep
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
+        d = ablate.run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, quiet=True)
+    assert d["done"] == 4 and not d["failed"]
+    assert (tmp_path / "dask" / "results.csv").read_bytes() == (tmp / "out" / "results.csv").read_bytes()
