@@ -397,6 +397,8 @@ def _pupil_section(p: dict | None, has_fig: bool) -> list[str]:
         lines.append(f"The calibrator's own verdict: {p['calibrator_verdict']}.")
     if has_fig:
         lines += ["", "![pupil shift](pupil.png)"]
+    if p.get("rho_s_curve_png"):
+        lines += ["", f"![rho_s search]({p['rho_s_curve_png']})"]
     return lines
 
 
@@ -452,6 +454,10 @@ def write_report(out_dir, *, truth, results: dict, held_out=None, timings=None, 
     pc = pupil_curves(comparisons[ame].lens, truth) if ame else None
     if pc is not None:
         plots.pupil_curves({ame: pc}, out / "pupil.png", title="Pupil shift: recovered (band) against truth")
+        curve = (comparisons[ame].lens.fit or {}).get("rho_s_curve")
+        if isinstance(curve, dict) and curve.get("rho_s"):
+            plots.rho_s_curve(curve, out / "rho_s_curve.png", comparisons[ame].lens.rho_s)
+            pupil["rho_s_curve_png"] = "rho_s_curve.png"
     figs = _figures(comparisons, out, split)
     t1 = table1(comparisons, ame)
     write_csv(t1, out / "table1.csv")

@@ -46,7 +46,7 @@ def case():
     truth = lm.resolve("pancam_strong@0.25")
     ocam = ocam_fitted_to(truth, rng)
     ame = truth.with_params(truth.params * (1 + 1e-4 * rng.normal(size=truth.params.size)))
-    ame.fit = {"model": "ame", "n_points": 500,
+    ame.fit = {"model": "ame", "n_points": 500, "rho_s_curve": {"rho_s": [170.0, 175.0, 180.0], "rms_coord": [0.2, 0.05, 0.3]},
                "std": {k: abs(v) * 1e-4 + 1e-7 for k, v in truth.param_dict().items() if k != "z_a"}}
     results = {"ocam": (ocam, None, synthetic_residuals(ocam, truth, rng)),
                "ame": (ame, None, synthetic_residuals(ame, truth, rng))}
@@ -75,7 +75,8 @@ def test_every_file_is_written(written):
     md = (out / "report.md").read_text()
     pngs = [line.split("](")[1].rstrip(")") for line in md.splitlines() if line.startswith("![")]
     assert {"residuals_vs_zenith.png", "residuals_sensor.png", "radial_curves.png", "ray_error_vs_zenith.png",
-            "reproj_error_vs_zenith.png", "pupil.png", "ocam_ray_error_map.png", "ame_ray_error_map.png"} <= set(pngs)
+            "reproj_error_vs_zenith.png", "pupil.png", "rho_s_curve.png", "ocam_ray_error_map.png",
+            "ame_ray_error_map.png"} <= set(pngs)
     for f in pngs:
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f
     for label in ("ocam", "ame"):
