@@ -69,7 +69,7 @@ class BoardRenderer:
     """One Mitsuba scene (board + lens sensor); render(R, t, seed) -> (H, W) float32 image."""
 
     def __init__(self, lens, scene: Scene, variant: str | None = None):
-        self.mi = hs.set_variant(variant or scene.render["variant"])
+        self.mi = hs.set_variant(variant or resolved_variant(scene))
         r = scene.render
         self.spp = r["spp"]
         self.lens = lens
@@ -190,12 +190,17 @@ def versions() -> dict:
             "openexr": getattr(OpenEXR, "__version__", "?")}
 
 
+def resolved_variant(scene: Scene) -> str:
+    v = scene.render["variant"]
+    return hs.default_variant() if v == "auto" else v
+
+
 def cache_key(lens, scene: Scene) -> str:
-    """What decides the rendered bytes: the lens file, the scene file, the renderer version."""
+    """What decides the rendered bytes: lens file, scene file, variant actually used, renderer version."""
     import mitsuba
 
     blob = json.dumps({"lens": lm.dumps(lens), "scene": scene.to_toml(), "render_version": RENDER_VERSION,
-                       "mitsuba": mitsuba.__version__}, sort_keys=True)
+                       "variant": resolved_variant(scene), "mitsuba": mitsuba.__version__}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

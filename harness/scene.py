@@ -32,7 +32,8 @@ A scene file is TOML with strict keys (a typo is an error, never a silent defaul
     [render]
     spp = 16
     sampler = "stratified"         # "stratified" (jittered, spp a square), "independent", "grid" (strata centres)
-    variant = "llvm_ad_rgb"        # any llvm_* / cuda_* variant; scalar variants are refused
+    variant = "auto"               # "auto": cuda_ad_rgb on a GPU, else llvm_ad_rgb; or any llvm_*/cuda_*
+                                   # variant; scalar variants are refused
     image_scale = 1.0              # render the lens scaled (SPEC 3) for quick runs
     background = 0.5               # radiance seen where a ray misses the board
     blur_px = 0.0                  # Gaussian blur sigma (px); 0 = off
@@ -86,7 +87,7 @@ _SCHEMA = {
               "azimuth_deg": ([0.0, 360.0], "range"), "distance_mm": (None, "range"), "tilt_deg": ([0.0, 50.0], "range"),
               "max_view_deg": (70.0, "pos"),
               "lines": (None, "int"), "distance_ranges_mm": (None, "ranges")},
-    "render": {"spp": (16, "int"), "sampler": ("stratified", "str"), "variant": ("llvm_ad_rgb", "str"),
+    "render": {"spp": (16, "int"), "sampler": ("stratified", "str"), "variant": ("auto", "str"),
                "image_scale": (1.0, "pos"), "background": (0.5, "unit"), "blur_px": (0.0, "nonneg"),
                "noise": (0.0, "nonneg"), "shot_noise": (0.0, "nonneg"), "bit_depth": ("float", "depth")},
 }
@@ -170,6 +171,9 @@ def _normalise(d: dict) -> dict:
             if v is not None:
                 out[table][k] = _check(f"{table}.{k}", v, kind)
     _check_consistency(out)
+    for table, keys in _SCHEMA.items():       # canonical key order: to_toml() is stable
+        if table:
+            out[table] = {k: out[table][k] for k in keys if k in out[table]}
     return out
 
 
@@ -229,8 +233,8 @@ def _check_consistency(d: dict) -> None:
     if r["variant"].startswith("scalar"):
         raise SceneError(f"render.variant {r['variant']!r} is refused: scalar variants call the Python sensor per "
                          "sample (about 100x slower); use llvm_ad_rgb or a cuda_ad_* variant")
-    if not r["variant"].startswith(("llvm_", "cuda_")):
-        raise SceneError(f"render.variant must be an llvm_* or cuda_* Mitsuba variant, got {r['variant']!r}")
+    if r["variant"] != "auto" and not r["variant"].startswith(("llvm_", "cuda_")):
+        raise SceneError(f"render.variant must be \"auto\" or an llvm_* / cuda_* Mitsuba variant, got {r['variant']!r}")
 
 
 @dataclass(frozen=True)
