@@ -1,0 +1,51 @@
+"""hhcal calibrate: fit a lens model to a corners table (SPEC 8).
+
+    hhcal calibrate CORNERS.csv --model ocam|ame|kb|pinhole --image-size W H [--order N] [--out R.toml]
+
+Writes R.toml (the lens with its [fit] table), R.poses.csv and R.residuals.csv. Bad input and
+a fit that did not converge end with a one-line reason and a non-zero exit; nothing is written.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .api import calibrate
+from .checks import MODELS
+from .result import write_result
+from .solver import LOSSES
+from .tables import read_corners
+
+
+def add_arguments(p):
+    p.add_argument("corners", help="corners table (CSV: pose, corner, X, Y, Z, u, v)")
+    p.add_argument("--model", required=True, choices=MODELS)
+    p.add_argument("--image-size", required=True, nargs=2, type=int, metavar=("W", "H"))
+    p.add_argument("--order", type=int, help="polynomial order (ocam, ame; default 4)")
+    p.add_argument("--out", help="result lens file (default: <corners stem>.<model>.toml beside the table)")
+    p.add_argument("--loss", default="linear", choices=LOSSES, help="robust loss (default linear)")
+    p.add_argument("--f-scale", type=float, default=1.0, help="residual norm (px) where the robust loss bends")
+    p.add_argument("--rho-s", type=float, help="ame: fixed rho_s in px (default: searched)")
+    p.add_argument("--pupil-bound-mm", type=float, default=50.0, help="ame: bound on the pupil shift (lens size)")
+    p.add_argument("--no-nested", action="store_true", help="ame: skip the no-pupil fit and its test")
+    p.add_argument("--no-center-search", action="store_true", help="start the centre at the image centre")
+    p.add_argument("--max-iter", type=int, default=200)
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def run(args) -> int:
+    corners = read_corners(args.corners)
+    out = Path(args.out) if args.out else Path(args.corners).with_suffix(f".{args.model}.toml")
+    opts = dict(loss=args.loss, f_scale=args.f_scale, max_iter=args.max_iter, progress=not args.quiet,
+                center_search=not args.no_center_search)
+    if args.model == "ame":
+        opts.update(rho_s=args.rho_s, pupil_bound_mm=args.pupil_bound_mm, nested=not args.no_nested)
+    result = calibrate(corners, args.model, tuple(args.image_size), order=args.order, **opts)
+    write_result(result, out)
+    f = result.fit
+    print(f"{args.model}: rms {f['rms_coord']:.4f} px per coordinate, {f['rms_point']:.4f} px per point, "
+          f"{f['n_points']} corners, {f['iterations']} iterations, {f['seconds']:.2f} s -> {out}")
+    if "verdict" in f:
+        print(f["verdict"])
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,162 @@
+"""Linear initialisation of a central radially symmetric camera (Scaramuzza et al. 2006, OCamCalib).
+
+For a planar board (Z = 0) and a pixel at ideal coordinates (x, y) with rho = |(x, y)|, the
+ray (x, y, w), w = -f(rho), is parallel to P = R [X, Y, 0] + t. The third row of
+(x, y, w) x P = 0 does not involve f:
+
+    x (r21 X + r22 Y + t2) - y (r11 X + r12 Y + t1) = 0
+
+so each view gives (r11, r12, r21, r22, t1, t2) up to scale (smallest singular vector);
+orthonormality gives r31, r32 up to a sign; the other two rows are then linear in the
+polynomial a0, a2..aN (a1 = 0, as OCamCalib) shared by all views and one t3 per view.
+The distortion centre is found by a coarse-to-fine grid search on the linear solution's
+angular error. Everything is vectorised over views (batched 6x6 eigenproblems).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import matrix_to_rodrigues
+
+
+@dataclass
+class CentralInit:
+    center: np.ndarray          # (2,)
+    poly: np.ndarray            # a0, a1 = 0, a2..aN
+    rvecs: np.ndarray           # (K, 3)
+    tvecs: np.ndarray           # (K, 3)
+    error_rad: float            # RMS angle between model rays and board points
+
+
+def _view_sums(view, rows, K):
+    """sum over each view's observations of rows[i]^T rows[i]: (K, m, m); view sorted, every view present."""
+    outer = rows[:, :, None] * rows[:, None, :]
+    starts = np.searchsorted(view, np.arange(K))
+    return np.add.reduceat(outer, starts, axis=0)
+
+
+def _view_total(view, values, K):
+    return np.add.reduceat(values, np.searchsorted(view, np.arange(K)), axis=0)
+
+
+def _partial_extrinsics(view, Xb, x, y, K):
+    """(r11, r12, r21, r22, t1, t2) per view, scale |r1| = |r2| = 1 once r31, r32 are found."""
+    s = np.max(np.abs(Xb[:, :2])) or 1.0
+    X, Y = Xb[:, 0] / s, Xb[:, 1] / s
+    A = np.stack([-y * X, -y * Y, x * X, x * Y, -y, x], axis=1)
+    A /= np.linalg.norm(A, axis=1, keepdims=True) + 1e-300
+    _, vecs = np.linalg.eigh(_view_sums(view, A, K))
+    h = vecs[:, :, 0]                                   # (K, 6) smallest eigenvector
+    r11, r12, r21, r22, t1, t2 = h.T
+    t1, t2 = t1 * s, t2 * s
+    # r31, r32 from r1 . r2 = 0 and |r1| = |r2|
+    Aa, Bb, Cc = r11 ** 2 + r21 ** 2, r12 ** 2 + r22 ** 2, r11 * r12 + r21 * r22
+    dBA = Bb - Aa
+    r31sq = np.maximum(0.5 * (dBA + np.sqrt(dBA ** 2 + 4 * Cc ** 2)), 0.0)
+    r31 = np.sqrt(r31sq)
+    r32sq = np.maximum(r31sq + dBA, 0.0)
+    r32 = np.where(r31 > 1e-12 * np.sqrt(Aa + Bb), -Cc / np.where(r31 > 0, r31, 1), np.sqrt(r32sq))
+    lam = 1.0 / np.sqrt(Aa + r31 ** 2)
+    M = np.stack([r11, r12, r21, r22, t1, t2, r31, r32], axis=1) * lam[:, None]
+    # overall sign: each point's (Px, Py) must point along its pixel's (x, y)
+    Px = M[view, 0] * Xb[:, 0] + M[view, 1] * Xb[:, 1] + M[view, 4]
+    Py = M[view, 2] * Xb[:, 0] + M[view, 3] * Xb[:, 1] + M[view, 5]
+    agree = _view_total(view, x * Px + y * Py, K)
+    return M * np.where(agree < 0, -1.0, 1.0)[:, None]
+
+
+def _poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale):
+    """Linear equations in (a0, a2..aN [scaled], t3 per view) of the two remaining rows."""
+    X, Y = Xb[:, 0], Xb[:, 1]
+    m = M[view]
+    C = m[:, 0] * X + m[:, 1] * Y + m[:, 4]
+    B = m[:, 2] * X + m[:, 3] * Y + m[:, 5]
+    D = sign[view] * (m[:, 6] * X + m[:, 7] * Y)
+    pw = np.stack([np.ones_like(rho)] + [(rho / rho_scale) ** i for i in range(2, order + 1)], axis=1)
+    # y (D + t3) + f B = 0  and  -f C - x (D + t3) = 0,  f = sum a_i rho^i
+    rows1, rhs1 = np.hstack([B[:, None] * pw, y[:, None]]), -y * D
+    rows2, rhs2 = np.hstack([-C[:, None] * pw, -x[:, None]]), x * D
+    return rows1, rhs1, rows2, rhs2
+
+
+def _choose_signs(view, Xb, x, y, rho, M, K, rho_scale):
+    """Per view, the r3 sign whose own low-order fit has a0 < 0 and the smaller residual."""
+    best = np.ones(K)
+    cost = np.full((2, K), np.inf)
+    for j, sgn in enumerate((1.0, -1.0)):
+        sign = np.full(K, sgn)
+        r1, b1, r2, b2 = _poly_rows(view, Xb, x, y, rho, M, sign, 2, rho_scale)
+        S = _view_sums(view, np.hstack([r1, b1[:, None]]), K) + _view_sums(view, np.hstack([r2, b2[:, None]]), K)
+        N, g = S[:, :-1, :-1], S[:, :-1, -1]
+        try:
+            sol = np.linalg.solve(N + 1e-12 * np.eye(3) * np.trace(N, axis1=1, axis2=2)[:, None, None], g[:, :, None])[..., 0]
+        except np.linalg.LinAlgError:
+            continue
+        res = S[:, -1, -1] - 2 * np.einsum("ki,ki->k", sol, g) + np.einsum("ki,kij,kj->k", sol, N, sol)
+        cost[j] = np.where(sol[:, 0] < 0, res, np.inf)
+    best[cost[1] < cost[0]] = -1.0
+    return best
+
+
+def linear_init(view, Xb, uv, center, order, K) -> CentralInit | None:
+    """Scaramuzza's linear estimate for one centre guess; None when no consistent solution."""
+    x, y = uv[:, 0] - center[0], uv[:, 1] - center[1]
+    rho = np.hypot(x, y)
+    rho_scale = float(np.max(rho)) or 1.0
+    M = _partial_extrinsics(view, Xb, x, y, K)
+    sign = _choose_signs(view, Xb, x, y, rho, M, K, rho_scale)
+    r1, b1, r2, b2 = _poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale)
+    npoly = order
+    # normal equations with the per-view t3 eliminated (Schur complement): no dense 2n x (N + K) matrix
+    S = _view_sums(view, np.hstack([r1, b1[:, None]]), K) + _view_sums(view, np.hstack([r2, b2[:, None]]), K)
+    Saa, ga = S[:, :npoly, :npoly].sum(axis=0), S[:, :npoly, -1].sum(axis=0)
+    Sat, Dt, gt = S[:, :npoly, npoly], S[:, npoly, npoly], S[:, npoly, -1]
+    if np.any(Dt <= 0):
+        return None
+    lhs = Saa - np.einsum("ki,kj->ij", Sat / Dt[:, None], Sat)
+    rhs = ga - np.einsum("ki,k->i", Sat / Dt[:, None], gt)
+    d = np.sqrt(np.abs(np.diag(lhs))) + 1e-300
+    try:
+        av = np.linalg.solve(lhs / np.outer(d, d), rhs / d) / d
+    except np.linalg.LinAlgError:
+        return None
+    sol = np.concatenate([av, (gt - Sat @ av) / Dt])
+    a = sol[:npoly] / rho_scale ** np.array([0] + list(range(2, order + 1)))
+    if not (a[0] < 0) or not np.all(np.isfinite(sol)):
+        return None
+    t3 = sol[npoly:]
+    poly = np.concatenate([[a[0], 0.0], a[1:]])
+    R = np.zeros((K, 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = M[:, 0], M[:, 1], M[:, 2], M[:, 3]
+    R[:, 2, 0], R[:, 2, 1] = sign * M[:, 6], sign * M[:, 7]
+    R[:, :, 2] = np.cross(R[:, :, 0], R[:, :, 1])
+    U, _, Vt = np.linalg.svd(R)
+    R = U @ Vt                                            # nearest rotation
+    tv = np.stack([M[:, 4], M[:, 5], t3], axis=1)
+    # angular error between model rays and board points
+    f = np.polynomial.polynomial.polyval(rho, poly)
+    ray = np.stack([x, y, -f], axis=1)
+    P = np.einsum("nij,nj->ni", R[view], Xb) + tv[view]
+    cosang = np.einsum("ni,ni->n", ray, P) / (np.linalg.norm(ray, axis=1) * np.linalg.norm(P, axis=1))
+    err = float(np.sqrt(np.mean(np.arccos(np.clip(cosang, -1, 1)) ** 2)))
+    return CentralInit(np.asarray(center, float), poly, matrix_to_rodrigues(R), tv, err)
+
+
+def search_center(view, Xb, uv, image_size, order, K, levels=4, grid=5, window=0.1) -> CentralInit | None:
+    """Coarse-to-fine grid search of the distortion centre on the linear solution's angular error."""
+    w, h = image_size
+    c0 = np.array([(w - 1) / 2, (h - 1) / 2])
+    half = window * np.array([w, h])
+    best = linear_init(view, Xb, uv, c0, order, K)
+    for _ in range(levels):
+        base = best.center if best is not None else c0
+        offs = np.linspace(-1, 1, grid)
+        for ox in offs:
+            for oy in offs:
+                cand = linear_init(view, Xb, uv, base + half * (ox, oy), order, K)
+                if cand is not None and (best is None or cand.error_rad < best.error_rad):
+                    best = cand
+        half = half * 2.0 / (grid - 1)
+    return best

@@ -1,0 +1,414 @@
+"""The calibration pipelines: every model fitted through the same sparse core (calib.solver).
+
+ocam    Scaramuzza 2006 / OCamCalib: linear extrinsics and polynomial with a centre search,
+        then poses-only and joint Levenberg-Marquardt refinement (a1 = 0).
+ame     Simioni et al. 2024, section 3.3: the central fit first; AME intrinsics refined from
+        it with the pupil shift added (bounded to the lens size); then the hyper-hemispherical
+        polynomial extension; alternating extrinsic / intrinsic refinement; a final joint
+        refinement. z_a = 0 (gauge, SPEC 2.2). rho_s by an outer 1-D search (grid, then
+        Brent's method), its curve kept. The same search without the pupil terms gives the
+        nested model for the pupil significance test (calib.pupil).
+kb      Kannala-Brandt: poses from the central linear init, a linear fit of theta_d, joint LM.
+pinhole Zhang's closed form, then joint LM.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from lens_models import AmeModel, KbModel, OcamModel, PinholeModel
+
+from .checks import CalibError
+from .init_central import linear_init, search_center
+from .init_poses import poses_from_rays, zhang_init
+from .problem import BundleProblem, Observations
+from .solver import LOSSES, SolveResult, solve
+
+WORK_ZENITH = 179.0          # working models: valid range = monotonic range, not a declared circle
+PINHOLE_WORK_ZENITH = 89.0
+DEFAULT_ORDER = {"ocam": 4, "ame": 4}
+
+
+@dataclass
+class Options:
+    """Calibration options (all keyword arguments of calib.calibrate)."""
+
+    loss: str = "linear"             # robust loss: linear | huber | soft_l1 | cauchy
+    f_scale: float = 1.0             # px: residual norm where the robust loss bends
+    max_iter: int = 200
+    center_search: bool = True
+    rho_s: float | None = None       # ame: fixed rho_s (px) instead of the search
+    rho_s_grid: int = 7              # ame: grid points of the rho_s search before Brent
+    rho_s_tol: float = 1e-3          # ame: relative tolerance of Brent's search (a joint LM with rho_s free follows)
+    search_iter: int = 40            # ame: iteration cap of each fit inside the rho_s search
+    pupil_bound_mm: float = 50.0     # ame: |pupil shift| at the outermost corner bounded by this
+    alternations: int = 2            # ame: extrinsic / intrinsic alternations before the joint fit
+    nested: bool = True              # ame: also fit AME without pupil shift and test the pupil terms
+    alpha: float = 0.01              # ame: significance level of the nested test
+    pupil_tol_mm: float = 1.0        # ame: 3-sigma radial shift at the edge below this = "constrained"
+    allow_unconverged: bool = False  # return (not raise) a fit that did not converge
+    progress: bool = False           # one line per stage on stderr
+
+    @classmethod
+    def from_kwargs(cls, kw):
+        known = {f.name for f in fields(cls)}
+        bad = sorted(set(kw) - known)
+        if bad:
+            raise CalibError(f"unknown calibration option{'s' if len(bad) > 1 else ''} {', '.join(bad)} "
+                             f"(known: {', '.join(sorted(known))})")
+        o = cls(**kw)
+        if o.loss not in LOSSES:
+            raise CalibError(f"unknown loss {o.loss!r} (known: {', '.join(LOSSES)})")
+        if not (o.f_scale > 0):
+            raise CalibError(f"f_scale must be positive, got {o.f_scale}")
+        return o
+
+
+@dataclass
+class Fit:
+    """A finished pipeline: the problem, the final solve, and what the result table needs."""
+
+    problem: BundleProblem
+    res: SolveResult
+    names: tuple
+    free_intr: np.ndarray
+    final_model: object              # callable intr -> lens model with a declared image circle
+    stages: list = field(default_factory=list)
+    n_hyper: int = 0                 # hyperparameters chosen by outer search (counted in dof)
+    extra: dict = field(default_factory=dict)
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+
+
+def _say(opts, msg):
+    if opts.progress:
+        print(f"calibrate: {msg}", file=sys.stderr, flush=True)
+
+
+def _run(problem, x0, free_intr, poses_free, opts, stages, name, lower=None, upper=None, max_iter=None):
+    free = np.concatenate([free_intr, np.full(6 * problem.K, bool(poses_free))])
+    t0 = time.perf_counter()
+    res = solve(problem, x0, free=free, lower=lower, upper=upper, loss=opts.loss, f_scale=opts.f_scale, group=2, n_global=problem.P, block=6,
+                max_iter=max_iter or opts.max_iter)
+    rms = np.sqrt(res.ssr / max(res.residuals.size, 1)) if np.isfinite(res.ssr) else np.inf
+    stages.append({"stage": name, "iterations": res.iterations, "rms_coord": float(rms), "converged": res.converged,
+                   "seconds": time.perf_counter() - t0})
+    _say(opts, f"{name}: {res.iterations} iterations, rms {rms:.4g} px/coord, {res.message}")
+    return res
+
+
+def _require_start(res, what):
+    if not np.isfinite(res.cost):
+        raise CalibError(f"{what}: {res.message}")
+
+
+# --- ocam ------------------------------------------------------------------------------------
+
+def _ocam_make(image_size, zen=WORK_ZENITH, check=False):
+    return lambda p: OcamModel(image_size, p[0:2], p[2:5], p[5:], zen, check=check)
+
+
+def central_init(obs: Observations, image_size, order, opts):
+    w, h = image_size
+    if opts.center_search:
+        init = search_center(obs.view, obs.Xb, obs.uv, image_size, order, obs.n_views)
+    else:
+        init = linear_init(obs.view, obs.Xb, obs.uv, np.array([(w - 1) / 2, (h - 1) / 2]), order, obs.n_views)
+    if init is None:
+        raise CalibError("linear initialisation failed: no consistent central solution (degenerate views?)")
+    return init
+
+
+def fit_ocam(obs, image_size, order, opts) -> Fit:
+    init = central_init(obs, image_size, order, opts)
+    _say(opts, f"ocam linear init: centre ({init.center[0]:.2f}, {init.center[1]:.2f}), "
+               f"angular error {np.degrees(init.error_rad):.3g} deg")
+    intr0 = np.concatenate([init.center, [1.0, 0.0, 0.0], init.poly])
+    prob = BundleProblem(obs, _ocam_make(image_size), intr0.size)
+    free = np.ones(intr0.size, bool)
+    free[4] = False                                     # e = 0: rotation gauge (calib.gauge)
+    free[6] = False                                     # a1 = 0 (OCamCalib)
+    stages = []
+    x0 = prob.pack(intr0, init.rvecs, init.tvecs)
+    r1 = _run(prob, x0, free & False, True, opts, stages, "ocam poses", max_iter=30)
+    _require_start(r1, "ocam refinement")
+    r2 = _run(prob, r1.x, free, True, opts, stages, "ocam joint")
+    names = OcamModel(image_size, intr0[:2], intr0[2:5], intr0[5:], WORK_ZENITH, check=False).param_names
+    return Fit(prob, r2, names, free, lambda p, zen: OcamModel(image_size, p[0:2], p[2:5], p[5:], zen), stages)
+
+
+# --- ame -------------------------------------------------------------------------------------
+
+class _AmeSearch:
+    """Joint AME fits at given rho_s, warm-started from the nearest fit already made."""
+
+    def __init__(self, obs, image_size, n_poly, opts, pupil: bool, names):
+        self.obs, self.size, self.n, self.opts, self.pupil = obs, image_size, n_poly, opts, pupil
+        self.names = names
+        self.cache: dict[float, tuple] = {}
+        self.stages = []
+        self.rho_edge = 0.0
+        # valid range just past the observed field: beyond it a trial pupil polynomial would
+        # grow a caustic that makes every projection take the slow bracketing path
+        self.work_zenith = WORK_ZENITH
+        self.x_central = None
+
+    def make(self, rho_s, zen=None, check=False):
+        n, size = self.n, self.size
+        zen = self.work_zenith if zen is None else zen
+        return lambda p: AmeModel(size, p[0:2], p[2:5], p[5:5 + n], rho_s, (p[8 + n], p[9 + n]), p[5 + n],
+                                  p[6 + n], p[7 + n], zen, check=check)
+
+    def free(self, pupil=None, hh=True):
+        n = self.n
+        f = np.ones(10 + n, bool)
+        f[4] = False                                   # e = 0: rotation gauge (calib.gauge)
+        f[6] = False                                   # a1 = 0
+        f[5 + n] = False                               # z_a = 0: gauge (SPEC 2.2)
+        if not (self.pupil if pupil is None else pupil):
+            f[6 + n:8 + n] = False
+        if not hh:
+            f[8 + n:10 + n] = False
+        return f
+
+    def bounds(self, prob, rho_s):
+        """Pupil shift at the outermost observed radius bounded by the lens size (the paper's bound)."""
+        lo = np.full(prob.shape[1], -np.inf)
+        hi = np.full(prob.shape[1], np.inf)
+        t = max(self.rho_edge - rho_s, 1.0)
+        b = self.opts.pupil_bound_mm / t ** 2
+        lo[6 + self.n:8 + self.n], hi[6 + self.n:8 + self.n] = -b, b
+        return lo, hi
+
+    def problem(self, rho_s):
+        return BundleProblem(self.obs, self.make(rho_s), 10 + self.n)
+
+    def heuristic(self, rho_s, x_central):
+        """The paper's sequence at one rho_s, from the central fit."""
+        prob = self.problem(rho_s)
+        lo, hi = self.bounds(prob, rho_s)
+        o, st = self.opts, self.stages
+        x = self.x_central = x_central
+        if self.pupil:
+            x = _run(prob, x, self.free(hh=False), False, o, st, "ame intrinsics + pupil", lo, hi).x
+        x = _run(prob, x, self.free(), False, o, st, "ame intrinsics + hh extension", lo, hi).x
+        for k in range(o.alternations):
+            x = _run(prob, x, self.free() & False, True, o, st, f"ame extrinsics {k + 1}", lo, hi).x
+            x = _run(prob, x, self.free(), False, o, st, f"ame intrinsics {k + 1}", lo, hi).x
+        res = _run(prob, x, self.free(), True, o, st, "ame joint", lo, hi)
+        self.cache[float(rho_s)] = (res, prob, lo, hi)
+        return res
+
+    def joint(self, rho_s):
+        rho_s = float(rho_s)
+        if rho_s in self.cache:
+            return self.cache[rho_s][0]
+        near = min(self.cache, key=lambda r: abs(r - rho_s))
+        x0 = self.cache[near][0].x
+        prob = self.problem(rho_s)
+        lo, hi = self.bounds(prob, rho_s)
+        res = _run(prob, np.clip(x0, lo, hi), self.free(), True, self.opts, self.stages,
+                   f"ame{'' if self.pupil else ' no-pupil'} joint at rho_s {rho_s:.4f}", lo, hi,
+                   max_iter=self.opts.search_iter)
+        if not np.isfinite(res.cost) and self.x_central is not None:
+            # the neighbour's solution leaves a corner outside this rho_s's valid range: restart
+            res = _run(prob, np.clip(self.x_central, lo, hi), self.free(), True, self.opts, self.stages,
+                       f"ame{'' if self.pupil else ' no-pupil'} joint at rho_s {rho_s:.4f} from the central fit", lo, hi,
+                       max_iter=self.opts.search_iter)
+        self.cache[rho_s] = (res, prob, lo, hi)
+        return res
+
+    def cost(self, rho_s):
+        res = self.joint(rho_s)
+        return res.cost if np.isfinite(res.cost) else np.inf
+
+    def search(self, grid, start_index):
+        """Grid outward from the heuristic's rho_s, then Brent between the best point's neighbours."""
+        order = sorted(range(len(grid)), key=lambda i: abs(i - start_index))
+        costs = np.array([self.cost(grid[i]) for i in order])
+        costs = costs[np.argsort(order)]
+        k = int(np.argmin(costs))
+        a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+        if b > a:
+            minimize_scalar(self.cost, bounds=(a, b), method="bounded",
+                            options={"xatol": self.opts.rho_s_tol * grid[k], "maxiter": 20})
+        best = min(self.cache, key=lambda r: self.cache[r][0].cost)
+        return best
+
+    def refine_rho_s(self, rho_s, lo_rho, hi_rho):
+        """Final joint refinement with rho_s itself free (its column by central differences)."""
+        res0, _, lo, hi = self.cache[rho_s]
+        P = 10 + self.n
+        n, size, zen = self.n, self.size, self.work_zenith
+
+        def make(p):
+            return AmeModel(size, p[0:2], p[2:5], p[5:5 + n], p[P], (p[8 + n], p[9 + n]), p[5 + n], p[6 + n],
+                            p[7 + n], zen, check=False)
+
+        def extra(p, pts):
+            h = 1e-5 * max(p[P], 1.0)
+            up, dn = p.copy(), p.copy()
+            up[P] += h
+            dn[P] -= h
+            return ((make(up).project(pts)[0] - make(dn).project(pts)[0]) / (2 * h))[:, :, None]
+
+        prob = BundleProblem(self.obs, make, P + 1, extra)
+        x0 = np.concatenate([res0.x[:P], [rho_s], res0.x[P:]])
+        lo = np.concatenate([lo[:P], [lo_rho], lo[P:]])
+        hi = np.concatenate([hi[:P], [hi_rho], hi[P:]])
+        free = np.append(self.free(), True)
+        res = _run(prob, x0, free, True, self.opts, self.stages,
+                   f"ame{'' if self.pupil else ' no-pupil'} final joint with rho_s", lo, hi)
+        return res, prob, lo, hi
+
+    def curve(self):
+        rs = sorted(self.cache)
+        n = self.obs.view.size * 2
+        return rs, [float(np.sqrt(self.cache[r][0].ssr / n)) for r in rs]
+
+
+def ame_from_central(x_central, n, K):
+    """AME vector (cx..e, a0..aN, z_a, b2, c2, h3, h4, poses) from a central ocam fit."""
+    intr = x_central[:5 + n]
+    return np.concatenate([intr, [0.0, 0.0, 0.0, 0.0, 0.0], x_central[5 + n:]])
+
+
+def fit_ame(obs, image_size, order, opts) -> Fit:
+    n = order + 1
+    central = fit_ocam(obs, image_size, order, opts)
+    if not central.res.converged:
+        _say(opts, f"central fit did not converge ({central.res.message}); continuing from it")
+    mc = OcamModel(image_size, central.res.x[:2], central.res.x[2:5], central.res.x[5:5 + n], WORK_ZENITH, check=False)
+    x_ideal, y_ideal = mc.to_ideal(obs.uv[:, 0], obs.uv[:, 1])
+    rho = np.hypot(x_ideal, y_ideal)
+    names = AmeModel(image_size, mc.center, mc.affine, mc.poly, 1.0, (0, 0), 0, 0, 0, WORK_ZENITH, check=False).param_names
+    x_c = ame_from_central(central.res.x, n, obs.n_views)
+    searches = [_AmeSearch(obs, image_size, n, opts, True, names)]
+    if opts.nested:
+        searches.append(_AmeSearch(obs, image_size, n, opts, False, names))
+    work_zenith = min(WORK_ZENITH, float(np.max(mc.zenith(rho))) + 5.0)
+    for s in searches:
+        s.rho_edge = float(np.max(rho))
+        s.work_zenith = work_zenith
+    if opts.rho_s is not None:
+        grid = np.array([float(opts.rho_s)])
+        if not (0 < grid[0] < np.max(rho)):
+            raise CalibError(f"rho_s = {opts.rho_s:g} px leaves no corner beyond it (outermost corner at {np.max(rho):.1f} px)")
+    else:
+        # rho_s keeps at least 5% of the corners (or 30) beyond it: h3, h4, b2, c2 need them
+        hi_q = min(0.9, 1.0 - 30.0 / rho.size)
+        grid = np.quantile(rho, np.linspace(0.3, hi_q, opts.rho_s_grid))
+    start = len(grid) // 2
+    best = []
+    for s in searches:
+        s.heuristic(grid[start], x_c)
+        best.append(s.search(grid, start) if len(grid) > 1 else float(grid[0]))
+        _say(opts, f"ame{'' if s.pupil else ' no-pupil'}: rho_s = {best[-1]:.4f} px")
+    full = searches[0]
+    finals = []
+    for s, rho_best in zip(searches, best):
+        if opts.rho_s is None:
+            finals.append(s.refine_rho_s(rho_best, float(grid[0]), float(grid[-1])))
+        else:
+            res, prob, lo, hi = s.cache[rho_best]
+            if not res.converged:
+                res = _run(prob, res.x, s.free(), True, opts, s.stages, "ame final joint", lo, hi)
+            finals.append((res, prob, lo, hi))
+    stages = central.stages + full.stages
+    res, prob, lo, hi = finals[0]
+    searched = opts.rho_s is None
+    all_names = names + (("rho_s",) if searched else ())
+    free = np.append(full.free(), True) if searched else full.free()
+    fit = Fit(prob, res, all_names, free, _ame_final(image_size, n, None if searched else best[0]), stages,
+              lower=lo, upper=hi)
+    rs, rms = full.curve()
+    fit.extra["rho_s"] = float(res.x[10 + n]) if searched else best[0]
+    fit.extra["rho_s_curve"] = {"rho_s": rs, "rms_coord": rms}
+    fit.extra["rho_edge"] = full.rho_edge
+    fit.extra["central"] = central
+    if opts.nested:
+        nres, nprob, _, _ = finals[1]
+        fit.extra["nested"] = {"res": nres, "problem": nprob, "curve": searches[1].curve(),
+                               "rho_s": float(nres.x[10 + n]) if searched else best[1],
+                               "free": np.append(searches[1].free(), True) if searched else searches[1].free(),
+                               "stages": searches[1].stages, "final_model": _ame_final(image_size, n, None if searched else best[1])}
+    return fit
+
+
+def _ame_final(image_size, n, rho_s):
+    """intr -> declared AmeModel; rho_s from the vector's last entry unless fixed."""
+    def final(p, zen):
+        rs = p[10 + n] if rho_s is None else rho_s
+        return AmeModel(image_size, p[0:2], p[2:5], p[5:5 + n], rs, (p[8 + n], p[9 + n]), p[5 + n], p[6 + n],
+                        p[7 + n], zen)
+    return final
+
+
+# --- kb --------------------------------------------------------------------------------------
+
+def fit_kb(obs, image_size, order, opts) -> Fit:
+    init = central_init(obs, image_size, 4, opts)
+    prob0 = BundleProblem(obs, None, 0)
+    P = prob0.points(np.concatenate([np.hstack([init.rvecs, init.tvecs]).ravel()]))
+    theta = np.arctan2(np.hypot(P[:, 0], P[:, 1]), P[:, 2])
+    rho = np.hypot(obs.uv[:, 0] - init.center[0], obs.uv[:, 1] - init.center[1])
+    V = np.stack([theta ** (2 * i + 1) for i in range(5)], axis=1)
+    c, *_ = np.linalg.lstsq(V, rho, rcond=None)
+    f = c[0]
+    if not (f > 0):
+        raise CalibError("kb initialisation failed: no positive focal length fits the linear init")
+    intr0 = np.concatenate([[f, f], init.center, c[1:] / f])
+    make = lambda p: KbModel(image_size, p[2:4], p[0], p[1], p[4:8], WORK_ZENITH, check=False)  # noqa: E731
+    prob = BundleProblem(obs, make, 8)
+    free = np.ones(8, bool)
+    stages = []
+    x0 = prob.pack(intr0, init.rvecs, init.tvecs)
+    r1 = _run(prob, x0, free & False, True, opts, stages, "kb poses", max_iter=30)
+    _require_start(r1, "kb refinement")
+    r2 = _run(prob, r1.x, free, True, opts, stages, "kb joint")
+    return Fit(prob, r2, KbModel.param_names, free,
+               lambda p, zen: KbModel(image_size, p[2:4], p[0], p[1], p[4:8], zen), stages)
+
+
+# --- pinhole ---------------------------------------------------------------------------------
+
+def fit_pinhole(obs, image_size, order, opts) -> Fit:
+    z = zhang_init(obs.view, obs.Xb, obs.uv, obs.n_views)
+    if z is None:
+        raise CalibError("Zhang initialisation failed: the homographies admit no camera (degenerate views?)")
+    fx, fy, cx, cy, rv, tv = z
+    intr0 = np.array([fx, fy, cx, cy, 0, 0, 0, 0, 0], float)
+    make = lambda p: PinholeModel(image_size, p[2:4], p[0], p[1], p[4:9], PINHOLE_WORK_ZENITH, check=False)  # noqa: E731
+    prob = BundleProblem(obs, make, 9)
+    free = np.ones(9, bool)
+    stages = []
+    x0 = prob.pack(intr0, rv, tv)
+    r1 = _run(prob, x0, free & False, True, opts, stages, "pinhole poses", max_iter=30)
+    _require_start(r1, "pinhole refinement")
+    r2 = _run(prob, r1.x, free, True, opts, stages, "pinhole joint")
+    return Fit(prob, r2, PinholeModel.param_names, free,
+               lambda p, zen: PinholeModel(image_size, p[2:4], p[0], p[1], p[4:9], zen), stages)
+
+
+PIPELINES = {"ocam": fit_ocam, "ame": fit_ame, "kb": fit_kb, "pinhole": fit_pinhole}
+
+
+# --- poses with intrinsics fixed ---------------------------------------------------------------
+
+def refit_poses(lens, obs, opts):
+    """Poses of every view with the lens fixed: closed form from the rays, then LM (poses only)."""
+    rays = lens.unproject(obs.uv)
+    if not rays.valid.all():
+        raise CalibError(f"{int((~rays.valid).sum())} corners lie outside the lens's valid image region")
+    rv, tv = poses_from_rays(obs.view, obs.Xb, rays.direction, obs.n_views)
+    intr = lens.params
+    make = lambda p: lens       # noqa: E731  (intrinsics fixed)
+    prob = BundleProblem(obs, make, intr.size)
+    stages = []
+    res = _run(prob, prob.pack(intr, rv, tv), np.zeros(intr.size, bool), True, opts, stages, "poses")
+    _require_start(res, "pose fit")
+    return prob, res
