@@ -7,6 +7,14 @@ A result is a calibration result file (read by calib.read_result) or an already 
 (lens, poses, residuals) triple. Every number in report.md comes from summary.json, and
 the interpretation sentences are generated from those numbers.
 
+summary.json keys: truth, models, central_label, ame_label, rms_convention, rms_central,
+rms_ame (per coordinate), rms_point_central, rms_point_ame, improvement_percent,
+split_zenith_deg, regions {label: {NF, HF, all}}, table1 {label: {mean_norm, sd_x, sd_y, ...}},
+ray_error {label: {angle_p50_deg, angle_p95_deg, angle_max_deg, angle_hf_max_deg, reproj_1m_p95_px,
+reproj_10m_p95_px, ray_dist_p95_mm, alignment, ...}}, held_out, params, fit, pupil (c2, std_c2,
+b2, std_b2, r_o_edge_mm, test_p_value, verdict, verdict_text, ...), timings, versions,
+interpretation (the sentences). NaN is written as null.
+
 Table 1 follows the paper (Simioni et al. 2024, Table 1 and Sec. 4.2): "Average [px]" is
 the mean residual norm mean(|d|) (OCamCalib's average reprojection error), "SD x" and
 "SD y" are the sample standard deviations of the x (u, column) and y (v, row) residual
