@@ -57,7 +57,7 @@ def _ame_extras(result, fit, obs, table, opts):
     ex = fit.extra
     f = result.lens.fit
     f["rho_s"] = float(ex["rho_s"])
-    f["rho_s_search"] = "fixed" if opts.rho_s is not None else "grid + Brent"
+    f["rho_s_search"] = "fixed" if opts.rho_s is not None else "grid of joint fits, then joint LM with rho_s free"
     f["rho_s_curve"] = dict(ex["rho_s_curve"])
     central = ex["central"]
     result.central = finalize("ocam", central, obs, table, 0.0, opts)
@@ -76,8 +76,6 @@ def _ame_extras(result, fit, obs, table, opts):
         test["reject"] = bool(test["p_value"] < opts.alpha)
         test["alpha"] = float(opts.alpha)
         f["nested"] = test
-        f["rho_s_curve"]["rms_coord_nested"] = list(nd["curve"][1])
-        f["rho_s_curve"]["rho_s_nested"] = list(nd["curve"][0])
     f["verdict"] = verdict(f["pupil"], test, opts.alpha, opts.pupil_tol_mm)
 
 

@@ -5,9 +5,9 @@ ocam    Scaramuzza 2006 / OCamCalib: linear extrinsics and polynomial with a cen
 ame     Simioni et al. 2024, section 3.3: the central fit first; AME intrinsics refined from
         it with the pupil shift added (bounded to the lens size); then the hyper-hemispherical
         polynomial extension; alternating extrinsic / intrinsic refinement; a final joint
-        refinement. z_a = 0 (gauge, SPEC 2.2). rho_s by an outer 1-D search (grid, then
-        Brent's method), its curve kept. The same search without the pupil terms gives the
-        nested model for the pupil significance test (calib.pupil).
+        refinement. z_a = 0 (gauge, SPEC 2.2). rho_s by an outer 1-D search (grid of joint fits, then
+        a joint LM with rho_s free inside the best grid cell), its curve kept. The same final
+        fit without the pupil terms gives the nested model for the pupil test (calib.pupil).
 kb      Kannala-Brandt: poses from the central linear init, a linear fit of theta_d, joint LM.
 pinhole Zhang's closed form, then joint LM.
 """
@@ -18,7 +18,6 @@ import time
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from lens_models import AmeModel, KbModel, OcamModel, PinholeModel
 
@@ -43,8 +42,7 @@ class Options:
     center_search: bool = True
     rho_s: float | None = None       # ame: fixed rho_s (px) instead of the search
     rho_s_grid: int = 7              # ame: grid points of the rho_s search before Brent
-    rho_s_tol: float = 1e-3          # ame: relative tolerance of Brent's search (a joint LM with rho_s free follows)
-    search_iter: int = 40            # ame: iteration cap of each fit inside the rho_s search
+    search_iter: int = 25            # ame: iteration cap of each fit inside the rho_s search
     pupil_bound_mm: float = 50.0     # ame: |pupil shift| at the outermost corner bounded by this
     alternations: int = 2            # ame: extrinsic / intrinsic alternations before the joint fit
     nested: bool = True              # ame: also fit AME without pupil shift and test the pupil terms
@@ -211,8 +209,12 @@ class _AmeSearch:
         x0 = self.cache[near][0].x
         prob = self.problem(rho_s)
         lo, hi = self.bounds(prob, rho_s)
-        res = _run(prob, np.clip(x0, lo, hi), self.free(), True, self.opts, self.stages,
-                   f"ame{'' if self.pupil else ' no-pupil'} joint at rho_s {rho_s:.4f}", lo, hi,
+        label = f"ame{'' if self.pupil else ' no-pupil'} at rho_s {rho_s:.4f}"
+        # the neighbour's polynomial re-fitted to this rho_s first (poses held), then everything
+        r0 = _run(prob, np.clip(x0, lo, hi), self.free(), False, self.opts, self.stages, label + ": intrinsics", lo, hi,
+                  max_iter=self.opts.search_iter)
+        x1 = r0.x if np.isfinite(r0.cost) else np.clip(x0, lo, hi)
+        res = _run(prob, x1, self.free(), True, self.opts, self.stages, label + ": joint", lo, hi,
                    max_iter=self.opts.search_iter)
         if not np.isfinite(res.cost) and self.x_central is not None:
             # the neighbour's solution leaves a corner outside this rho_s's valid range: restart
@@ -227,22 +229,23 @@ class _AmeSearch:
         return res.cost if np.isfinite(res.cost) else np.inf
 
     def search(self, grid, start_index):
-        """Grid outward from the heuristic's rho_s, then Brent between the best point's neighbours."""
+        """Joint fits on the grid, outward from the heuristic's rho_s; (best rho_s, its bracket)."""
         order = sorted(range(len(grid)), key=lambda i: abs(i - start_index))
-        costs = np.array([self.cost(grid[i]) for i in order])
-        costs = costs[np.argsort(order)]
+        costs = np.array([self.cost(grid[i]) for i in order])[np.argsort(order)]
         k = int(np.argmin(costs))
-        a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-        if b > a:
-            minimize_scalar(self.cost, bounds=(a, b), method="bounded",
-                            options={"xatol": self.opts.rho_s_tol * grid[k], "maxiter": 20})
-        best = min(self.cache, key=lambda r: self.cache[r][0].cost)
-        return best
+        return float(grid[k]), (float(grid[max(k - 1, 0)]), float(grid[min(k + 1, len(grid) - 1)]))
 
-    def refine_rho_s(self, rho_s, lo_rho, hi_rho):
-        """Final joint refinement with rho_s itself free (its column by central differences)."""
-        res0, _, lo, hi = self.cache[rho_s]
+    def refine(self, x0, rho_s, bracket, lo, hi, label):
+        """Final joint refinement; with a bracket, rho_s itself is free (its column by central differences).
+
+        x0 holds the AME intrinsics, then rho_s when a bracket is given, then the poses.
+        """
         P = 10 + self.n
+        free = self.free()
+        if bracket is None:
+            prob = self.problem(rho_s)
+            res = _run(prob, np.clip(x0, lo, hi), free, True, self.opts, self.stages, label, lo, hi)
+            return res, prob, lo, hi
         n, size, zen = self.n, self.size, self.work_zenith
 
         def make(p):
@@ -257,12 +260,9 @@ class _AmeSearch:
             return ((make(up).project(pts)[0] - make(dn).project(pts)[0]) / (2 * h))[:, :, None]
 
         prob = BundleProblem(self.obs, make, P + 1, extra)
-        x0 = np.concatenate([res0.x[:P], [rho_s], res0.x[P:]])
-        lo = np.concatenate([lo[:P], [lo_rho], lo[P:]])
-        hi = np.concatenate([hi[:P], [hi_rho], hi[P:]])
-        free = np.append(self.free(), True)
-        res = _run(prob, x0, free, True, self.opts, self.stages,
-                   f"ame{'' if self.pupil else ' no-pupil'} final joint with rho_s", lo, hi)
+        lo = np.concatenate([lo[:P], [bracket[0]], lo[P:]])
+        hi = np.concatenate([hi[:P], [bracket[1]], hi[P:]])
+        res = _run(prob, np.clip(x0, lo, hi), np.append(free, True), True, self.opts, self.stages, label, lo, hi)
         return res, prob, lo, hi
 
     def curve(self):
@@ -287,55 +287,56 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
     rho = np.hypot(x_ideal, y_ideal)
     names = AmeModel(image_size, mc.center, mc.affine, mc.poly, 1.0, (0, 0), 0, 0, 0, WORK_ZENITH, check=False).param_names
     x_c = ame_from_central(central.res.x, n, obs.n_views)
-    searches = [_AmeSearch(obs, image_size, n, opts, True, names)]
-    if opts.nested:
-        searches.append(_AmeSearch(obs, image_size, n, opts, False, names))
     work_zenith = min(WORK_ZENITH, float(np.max(mc.zenith(rho))) + 5.0)
-    for s in searches:
-        s.rho_edge = float(np.max(rho))
-        s.work_zenith = work_zenith
     if opts.rho_s is not None:
         grid = np.array([float(opts.rho_s)])
         if not (0 < grid[0] < np.max(rho)):
             raise CalibError(f"rho_s = {opts.rho_s:g} px leaves no corner beyond it (outermost corner at {np.max(rho):.1f} px)")
     else:
         # rho_s keeps at least 5% of the corners (or 30) beyond it: h3, h4, b2, c2 need them
-        hi_q = min(0.9, 1.0 - 30.0 / rho.size)
+        hi_q = min(0.85, 1.0 - 30.0 / rho.size)
         grid = np.quantile(rho, np.linspace(0.3, hi_q, opts.rho_s_grid))
     start = len(grid) // 2
-    best = []
-    for s in searches:
-        s.heuristic(grid[start], x_c)
-        best.append(s.search(grid, start) if len(grid) > 1 else float(grid[0]))
-        _say(opts, f"ame{'' if s.pupil else ' no-pupil'}: rho_s = {best[-1]:.4f} px")
-    full = searches[0]
-    finals = []
-    for s, rho_best in zip(searches, best):
-        if opts.rho_s is None:
-            finals.append(s.refine_rho_s(rho_best, float(grid[0]), float(grid[-1])))
-        else:
-            res, prob, lo, hi = s.cache[rho_best]
-            if not res.converged:
-                res = _run(prob, res.x, s.free(), True, opts, s.stages, "ame final joint", lo, hi)
-            finals.append((res, prob, lo, hi))
-    stages = central.stages + full.stages
-    res, prob, lo, hi = finals[0]
+    full = _AmeSearch(obs, image_size, n, opts, True, names)
+    full.rho_edge, full.work_zenith = float(np.max(rho)), work_zenith
+    full.heuristic(grid[start], x_c)
     searched = opts.rho_s is None
+    if searched:
+        rho_s, bracket = full.search(grid, start)
+        _say(opts, f"ame: best grid rho_s = {rho_s:.4f} px")
+    else:
+        rho_s, bracket = float(grid[0]), None
+    res0, _, lo, hi = full.cache[rho_s]
+    P = 10 + n
+    x0 = np.concatenate([res0.x[:P], [rho_s], res0.x[P:]]) if searched else res0.x
+    res, prob, lo_f, hi_f = full.refine(x0, rho_s, bracket, lo, hi,
+                                        "ame final joint" + (" with rho_s free" if searched else ""))
+    while searched and res.converged:
+        # rho_s stopped on its bracket: the profile's minimum lies in the next grid cell
+        k_lo, k_hi = np.searchsorted(grid, bracket[0]), np.searchsorted(grid, bracket[1])
+        at_lo, at_hi = res.x[P] <= bracket[0] and k_lo > 0, res.x[P] >= bracket[1] and k_hi < len(grid) - 1
+        if not (at_lo or at_hi):
+            break
+        bracket = (float(grid[k_lo - 1]) if at_lo else bracket[0], float(grid[k_hi + 1]) if at_hi else bracket[1])
+        res, prob, lo_f, hi_f = full.refine(res.x, rho_s, bracket, lo, hi, "ame final joint, rho_s bracket widened")
     all_names = names + (("rho_s",) if searched else ())
     free = np.append(full.free(), True) if searched else full.free()
-    fit = Fit(prob, res, all_names, free, _ame_final(image_size, n, None if searched else best[0]), stages,
-              lower=lo, upper=hi)
+    final = _ame_final(image_size, n, None if searched else rho_s)
+    fit = Fit(prob, res, all_names, free, final, central.stages + full.stages, lower=lo_f, upper=hi_f)
     rs, rms = full.curve()
-    fit.extra["rho_s"] = float(res.x[10 + n]) if searched else best[0]
-    fit.extra["rho_s_curve"] = {"rho_s": rs, "rms_coord": rms}
-    fit.extra["rho_edge"] = full.rho_edge
-    fit.extra["central"] = central
+    fit.extra.update(rho_s=float(res.x[P]) if searched else rho_s, rho_s_curve={"rho_s": rs, "rms_coord": rms},
+                     rho_edge=full.rho_edge, central=central)
     if opts.nested:
-        nres, nprob, _, _ = finals[1]
-        fit.extra["nested"] = {"res": nres, "problem": nprob, "curve": searches[1].curve(),
-                               "rho_s": float(nres.x[10 + n]) if searched else best[1],
-                               "free": np.append(searches[1].free(), True) if searched else searches[1].free(),
-                               "stages": searches[1].stages, "final_model": _ame_final(image_size, n, None if searched else best[1])}
+        # the same fit with b2 = c2 = 0 held, from the full solution: rho_s free again, so the
+        # full model nests it exactly and the F-test compares optimum against optimum
+        nest = _AmeSearch(obs, image_size, n, opts, False, names)
+        nest.rho_edge, nest.work_zenith = full.rho_edge, work_zenith
+        xn = res.x.copy()
+        xn[6 + n:8 + n] = 0.0
+        nres, nprob, _, _ = nest.refine(xn, rho_s, bracket, lo, hi, "ame without pupil: final joint")
+        fit.extra["nested"] = {"res": nres, "problem": nprob, "rho_s": float(nres.x[P]) if searched else rho_s,
+                               "free": np.append(nest.free(), True) if searched else nest.free(),
+                               "stages": nest.stages, "final_model": _ame_final(image_size, n, None if searched else rho_s)}
     return fit
 
 
