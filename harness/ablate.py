@@ -296,7 +296,7 @@ class Cell:
 def _fmt_level(v) -> str:
     if isinstance(v, list):
         rs = v if v and isinstance(v[0], list) else [v]
-        return "+".join(f"{r[0]:g}-{r[1]:g}" for r in rs)
+        return "+".join(f"{r[0]:.4g}-{r[1]:.4g}" for r in rs)
     if isinstance(v, float):
         return f"{v:g}"
     return str(v)
@@ -378,16 +378,20 @@ def _calib_options(sweep: Sweep, levels: dict, truth) -> dict:
 
 
 def _effective(levels: dict, study: dict, scene: dict) -> dict:
-    """Every factor's value as the cell runs it (sweep level, constant, or the default)."""
+    """Every factor's value as the cell runs it (sweep level, constant, or the default).
+
+    distance_mm is the level as the sweep gives it (so both pose modes of one level group
+    together); distance_ranges_mm are the ranges the scene actually draws from."""
     p = scene["poses"]
     ranges = p["distance_ranges_mm"] if p["mode"] == "near_far" else [p["distance_mm"]]
     eff = {
         "shift_scale": study["shift_scale"], "central_order": study["central_order"],
         "ame_variant": levels.get("ame_variant", "both"), "rho_s": levels.get("rho_s", "optimised"),
         "noise_px": study["noise_px"], "corners": study["corners"], "spp": scene["render"]["spp"],
-        "n_poses": p["count"], "distance_mm": ranges, "pose_mode": p["mode"], "lens": study["lens"],
-        "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
+        "n_poses": p["count"], "distance_mm": levels.get("distance_mm", ranges), "pose_mode": p["mode"],
+        "lens": study["lens"], "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
     }
+    eff["distance_ranges_mm"] = ranges
     eff["distance_spread"] = max(r[1] for r in ranges) / min(r[0] for r in ranges)
     return eff
 
@@ -747,6 +751,7 @@ def factor_columns(c: Cell) -> dict:
     for k in FACTORS:
         v = e[k]
         row[k] = _fmt_level(v) if k in ("distance_mm", "tilt_deg") else v
+    row["distance_ranges_mm"] = _fmt_level(e["distance_ranges_mm"])
     row["distance_spread"] = e["distance_spread"]
     return row
 

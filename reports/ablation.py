@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import matplotlib.ticker
 import numpy as np
 import pandas as pd
 
@@ -47,10 +48,20 @@ def varying(df: pd.DataFrame, exclude=()) -> list[str]:
     return [f for f in FACTORS if f in df and f not in exclude and df[f].nunique(dropna=False) > 1]
 
 
+def with_derived(df: pd.DataFrame, alpha: float = 0.01) -> pd.DataFrame:
+    """Adds pupil_rejected (1.0 where the no-pupil test rejects at alpha, per cell)."""
+    df = df.copy()
+    if "pupil_test_p_value" in df:
+        p = pd.to_numeric(df["pupil_test_p_value"], errors="coerce")
+        df["pupil_rejected"] = np.where(p.notna(), (p < alpha).astype(float), np.nan)
+    return df
+
+
 def aggregate(df: pd.DataFrame) -> pd.DataFrame:
     """Mean, std and count over seeds per combination of the varying factors (numeric columns)."""
+    df = with_derived(df)
     keys = varying(df)
-    num = [c for c in df.columns if c not in FACTORS and c not in ("cell_id", "seed", "distance_spread")
+    num = [c for c in df.columns if c not in FACTORS and c not in ("cell_id", "seed", "distance_spread", "distance_ranges_mm")
            and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])]
     if not len(df):
         return pd.DataFrame()
@@ -59,8 +70,9 @@ def aggregate(df: pd.DataFrame) -> pd.DataFrame:
     std = g[num].std(ddof=1).add_suffix("_std")
     out = pd.concat([mean, std], axis=1)
     out.insert(0, "n_seeds", g.size())
-    if "distance_spread" in df:
-        out.insert(0, "distance_spread", g["distance_spread"].first())
+    for col in ("distance_ranges_mm", "distance_spread"):
+        if col in df:
+            out.insert(0, col, g[col].first())
     return out.reset_index() if keys else out.reset_index(drop=True)
 
 
@@ -107,18 +119,30 @@ def crossing_shifts(df: pd.DataFrame) -> list[dict]:
 
 # --- figures --------------------------------------------------------------------------------------
 
-def _line_groups(agg: pd.DataFrame, x: str, df: pd.DataFrame):
-    """(group columns, list of (label, frame)) for lines against x; caps the count at MAX_LINES."""
-    others = varying(df, exclude=(x,))
-    while others and agg.groupby(others, sort=False, dropna=False).ngroups > MAX_LINES:
+HUE_PRIORITY = ("central_order", "shift_scale", "pose_mode", "noise_px", "ame_variant", "rho_s", "n_poses",
+                "distance_mm")
+
+
+def _line_groups(agg: pd.DataFrame, x: str, df: pd.DataFrame, per_group: int = 1, prefer=HUE_PRIORITY,
+                 exclude=()):
+    """(group columns, [(label, frame)]) for lines against x: the varying factors in `prefer` order,
+    the last dropped (averaged over) until at most MAX_LINES lines remain."""
+    others = varying(df, exclude=(x, *exclude))
+    others.sort(key=lambda f: prefer.index(f) if f in prefer else len(prefer) + FACTORS.index(f))
+    while others and agg.groupby(others, sort=False, dropna=False).ngroups * per_group > MAX_LINES:
         others = others[:-1]
     if not others:
         return others, [("", agg)]
     items = []
-    for key, g in agg.groupby(others, sort=False, dropna=False):
+    for key, g in agg.groupby(others, sort=True, dropna=False):
         key = key if isinstance(key, tuple) else (key,)
         items.append((", ".join(f"{k}={v}" for k, v in zip(others, key)), g))
     return others, items
+
+
+def _averaged_note(df, x, others, exclude=()) -> str:
+    averaged = [f for f in varying(df, exclude=(x, *exclude)) if f not in others]
+    return f"\n(mean over {', '.join(averaged)})" if averaged else ""
 
 
 def _mean_over(agg: pd.DataFrame, x: str, cols: list) -> pd.DataFrame:
@@ -138,7 +162,7 @@ def metric_vs(df: pd.DataFrame, agg: pd.DataFrame, x: str, metrics: dict, path, 
     metrics = {c: lb for c, lb in metrics.items() if c in agg}
     if not metrics:
         return None
-    others, items = _line_groups(agg, x, df)
+    others, items = _line_groups(agg, x, df, per_group=len(metrics))
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     styles = ["-", "--", ":", "-."]
     for j, (glabel, g) in enumerate(items):
@@ -154,8 +178,7 @@ def metric_vs(df: pd.DataFrame, agg: pd.DataFrame, x: str, metrics: dict, path, 
         ax.set_yscale("log")
     ax.set_xlabel(x)
     ax.set_ylabel(ylabel)
-    averaged = [f for f in varying(df, exclude=(x,)) if f not in others]
-    ax.set_title(title + (f"\n(mean over {', '.join(averaged)})" if averaged else ""), fontsize=10)
+    ax.set_title(title + _averaged_note(df, x, others), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -164,27 +187,35 @@ def metric_vs(df: pd.DataFrame, agg: pd.DataFrame, x: str, metrics: dict, path, 
 
 
 def observability_plot(df: pd.DataFrame, agg: pd.DataFrame, path) -> str | None:
-    """rel std of c2 and the pupil test's p-value against the distance spread, per pose mode."""
-    if "pupil_rel_std_c2" not in agg or not ({"distance_mm", "pose_mode"} & set(varying(df))):
+    """1-sigma radial pupil shift at the edge, and how often the no-pupil model is rejected,
+    against the distance spread, per pose mode."""
+    if "pupil_std_r_o_edge_mm" not in agg or not ({"distance_mm", "pose_mode"} & set(varying(df))):
         return None
-    others, items = _line_groups(agg, "distance_spread", df)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    for j, (glabel, g) in enumerate(items):
-        m = _mean_over(g, "distance_spread", ["pupil_rel_std_c2", "pupil_test_p_value"])
-        axes[0].plot(m.index, m["pupil_rel_std_c2"], marker="o", label=glabel or "all", color=plots.color("", j))
-        if "pupil_test_p_value" in m and m["pupil_test_p_value"].notna().any():
-            axes[1].plot(m.index, m["pupil_test_p_value"].clip(lower=1e-300), marker="o", label=glabel or "all",
-                         color=plots.color("", j))
-    axes[0].set_ylabel("std(c2) / |c2| (mean over seeds)")
-    axes[1].set_ylabel("p-value of the 'no pupil' test (mean over seeds)")
-    axes[1].axhline(0.01, color="0.3", ls=":", lw=1, label="alpha = 0.01")
-    for ax in axes:
+    prefer = ("pose_mode", "shift_scale", "noise_px", "n_poses")
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    panels = [(axes[0], agg, "pupil_std_r_o_edge_mm", "std of the radial pupil shift at the edge [mm]", ()),
+              (axes[1], agg[agg["shift_scale"] > 0] if "shift_scale" in agg else agg, "pupil_rejected",
+               "fraction of seeds rejecting 'no pupil' (p < 0.01)", ())]
+    notes = []
+    for ax, a, col, ylabel, excl in panels:
+        if col not in a or not len(a):
+            continue
+        others, items = _line_groups(a, "distance_spread", df, prefer=prefer, exclude=("distance_mm",))
+        for j, (glabel, g) in enumerate(items):
+            m = _mean_over(g, "distance_spread", [col])
+            ax.plot(m.index, m[col], marker="o", label=glabel or "all", color=plots.color("", j))
+        ax.set_ylabel(ylabel)
         ax.set_xscale("log")
-        ax.set_yscale("log")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("distance spread: farthest / nearest board distance")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
-    fig.suptitle("Pupil observability against the distance spread of the boards", fontsize=10)
+        notes.append(_averaged_note(df, "distance_spread", others, exclude=("distance_mm",)).strip())
+    axes[0].set_yscale("log")
+    axes[1].set_ylim(-0.05, 1.05)
+    fig.suptitle("Pupil observability against the distance spread of the boards " + (notes[0] if notes else ""),
+                 fontsize=10)
     fig.tight_layout()
     plots.save(fig, path)
     return Path(path).name
@@ -230,6 +261,14 @@ def md_table(df: pd.DataFrame, cols: list) -> list[str]:
     return lines
 
 
+def _level(v) -> str:
+    """A factor level as the sweep file reads (ranges as lo-hi, several joined by +)."""
+    if isinstance(v, list):
+        rs = v if v and isinstance(v[0], list) else [v]
+        return "+".join(f"{r[0]:g}-{r[1]:g}" for r in rs)
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
 def _crossing_text(c: dict) -> str:
     where = ", ".join(f"{k}={v}" for k, v in c.items() if k in FACTORS) or "all cells"
     lvl = f"{c['noise_level_px']:.3g} px ({c['noise_source']})"
@@ -250,9 +289,9 @@ def render_markdown(info: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: 
           f"({len(info['failed'])} failed), seeds {info['seeds']}.", ""]
     L += ["## Factors", ""]
     for k, v in info["factors"].items():
-        L.append(f"- {k}: {', '.join(map(str, v))}")
+        L.append(f"- {k}: {', '.join(_level(x) for x in v)}")
     for k, v in info["constants"].items():
-        L.append(f"- {k} = {v} (constant)")
+        L.append(f"- {k} = {_level(v)} (constant)")
     L.append("")
     if crossings:
         L += ["## Where the central model stops being good enough", "",
@@ -264,7 +303,7 @@ def render_markdown(info: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: 
               f"{len(crossings)} groups.", ""]
     cols = varying(df) + ["n_seeds"] + [f"rms_{m}" for m in labels] + ["improvement_percent"] + \
         [f"angle_p95_deg_{m}" for m in labels] + [f"reproj_10m_p95_px_{m}" for m in labels] + \
-        ["pupil_rel_std_c2", "pupil_test_p_value"]
+        ["pupil_std_r_o_edge_mm", "pupil_rejected"]
     if len(agg):
         L += ["## Results (mean over seeds)", "",
               "RMS per coordinate, sqrt(mean(du^2 + dv^2) / 2) px; ray error after best-fit frame alignment; "
@@ -275,9 +314,13 @@ def render_markdown(info: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: 
         L.append("")
     if "pupil_verdict" in df:
         L += ["## Pupil verdicts", ""]
-        vc = df.groupby(varying(df) or (lambda _: "all"), sort=False, dropna=False)["pupil_verdict"] \
-            .agg(lambda s: ", ".join(f"{k} x{n}" for k, n in s.value_counts().sort_index().items()))
-        L += [f"- {k}: {v}" for k, v in vc.items()] + [""]
+        keys = varying(df)
+        groups = df.groupby(keys, sort=False, dropna=False) if keys else [((), df)]
+        for key, g in groups:
+            key = key if isinstance(key, tuple) else (key,)
+            counts = ", ".join(f"{k} x{n}" for k, n in g["pupil_verdict"].value_counts().sort_index().items())
+            L.append(f"- {', '.join(f'{k}={v}' for k, v in zip(keys, key)) or 'all cells'}: {counts}")
+        L.append("")
     if figs:
         L += ["## Figures", ""]
         for cap, f in figs.items():

@@ -202,38 +202,55 @@ FAST = ("[calib]\name = { rho_s = %s, nested = false }\n[scene_overrides]\n\"pos
 
 @pytest.fixture(scope="module")
 def shift_sweep(tmp_path_factory):
-    """One real sweep, shift scale 0..4 with 0.1 px noise, run once for the checks below."""
+    """One real sweep through the command line, shift scale 0..2 with 0.1 px noise, run once for the
+    checks below."""
     tmp = tmp_path_factory.mktemp("shift")
     lens = central_truth_lens(tmp / "lens.toml")
     rho_s = lm.load(lens).rho_s
-    text = sweep_text("shift_scale = [0.0, 1.0, 2.0, 4.0]", FAST % rho_s, seeds="[5]").replace(
-        '"pancam_like@0.25"', f'"{lens}"')
-    sw = parse(text, tmp)
-    info = ablate.run_sweep(sw, tmp / "out", workers=2, quiet=True)
-    return sw, tmp, info
+    text = sweep_text("shift_scale = [0.0, 0.5, 1.0, 2.0]", FAST % rho_s, seeds="[5]").replace(
+        '"pancam_like@0.25"', '"lens.toml"')
+    (tmp / "sweep.toml").write_text(text)
+    rc = hhcal(["ablate", "--sweep", str(tmp / "sweep.toml"), "--out", str(tmp / "out"), "--workers", "2", "--quiet"])
+    return ablate.load_sweep(tmp / "sweep.toml"), tmp, rc
 
 
 def test_pipeline_shift_zero_matches_central_and_central_error_grows(shift_sweep):
-    sw, tmp, info = shift_sweep
-    assert info["done"] == 4 and not info["failed"]
+    sw, tmp, rc = shift_sweep
+    assert rc == 0
     df = pd.read_csv(tmp / "out" / "results.csv").sort_values("shift_scale")
+    assert len(df) == 4
     noise = 0.1
     s0 = df.iloc[0]
-    # truth central at shift 0: both fits reach the noise (per coordinate, less the fitted fraction)
+    # a central truth at shift 0: both fits reach the noise (per coordinate, less the fitted fraction)
     assert 0.8 * noise < s0["rms_ame"] < 1.05 * noise and 0.8 * noise < s0["rms_central"] < 1.05 * noise
     assert abs(s0["rms_central"] - s0["rms_ame"]) < 0.05 * noise
     rc = df["rms_central"].to_numpy()
     assert np.all(np.diff(rc) > 0), rc                                   # grows with the shift
     assert rc[-1] > 1.5 * noise                                          # and leaves the noise behind
-    assert np.all(df["rms_ame"] < 1.05 * noise)                          # AME stays at the noise
-    c = info["report"]["crossings"]
-    assert len(c) == 1 and c[0]["status"] == "crossed" and 0 < c[0]["crossing_shift"] < 4
+    assert np.all(df["rms_ame"] < 1.05 * noise), df["rms_ame"]            # AME stays at the noise
+    assert np.all(np.diff(df["angle_p95_deg_ocam"].to_numpy()) > 0)      # so do the central ray errors
+    c = pd.read_csv(tmp / "out" / "crossing.csv")
+    assert len(c) == 1 and c["status"][0] == "crossed" and 0 < c["crossing_shift"][0] < 1
+    assert "exceeds the noise 0.1 px (noise_px) at shift scale" in (tmp / "out" / "report.md").read_text()
 
 
 def test_dask_local_cluster_matches_local_pool(shift_sweep, tmp_path):
     distributed = pytest.importorskip("distributed")
-    sw, tmp, info = shift_sweep
+    sw, tmp, _ = shift_sweep
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
         d = ablate.run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, quiet=True)
     assert d["done"] == 4 and not d["failed"]
     assert (tmp_path / "dask" / "results.csv").read_bytes() == (tmp / "out" / "results.csv").read_bytes()
+
+
+def test_dask_path_runs_toy_cells_like_the_pool(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    sw = parse(TOY)
+    ablate.run_sweep(sw, tmp_path / "pool", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
+        part = ablate.run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
+                                max_cells=4, quiet=True, report=False)
+        rest = ablate.run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
+                                quiet=True, report=False)
+    assert part["ran"] == 4 and rest["ran"] == 8 and not rest["failed"]
+    assert (tmp_path / "pool" / "results.csv").read_bytes() == (tmp_path / "dask" / "results.csv").read_bytes()
