@@ -1,0 +1,284 @@
+"""One known-truth study, end to end: render -> detect -> calibrate -> compare -> report.
+
+`hhcal bench` runs one study from a config file; `hhcal ablate` runs one per sweep cell. Every
+stage writes its files into the study folder (SPEC 5-8), so any stage can be rerun and
+inspected on its own with the matching `hhcal` subcommand:
+
+    OUT/dataset/          hhcal render   (SPEC 5; content-addressed: a warm run is a no-op)
+    OUT/corners_blind.csv hhcal detect   (and corners_seeded.csv when asked for)
+    OUT/detect/           detector report against truth, per zenith bin
+    OUT/ocam.toml ...     hhcal calibrate (lens + [fit], .poses.csv, .residuals.csv)
+    OUT/report.md, summary.json, *.png, *.csv   reports.report
+
+A study config (TOML, strict keys), e.g. scenes/bench_default.toml:
+
+    lens = "pancam_like"            # built-in name, "name@scale" or a lens file
+    scene = "synth_default.toml"    # relative to the config file's folder
+    models = ["ocam", "ame"]
+    central_order = 4               # polynomial order of the central fit (and AME's f_N)
+    corners = "blind"               # blind | seeded | truth (truth + noise_px; no rendering)
+    compare_seeded = true           # also detect seeded, to separate detector from model error
+    noise_px = 0.0                  # Gaussian noise added to the corners (px, per coordinate)
+    held_out_every = 5              # every 5th pose is held out of the fit (0: none)
+    shift_scale = 1.0               # multiplies the truth's pupil coefficients b2, c2
+    [scene_overrides]               # dotted scene keys, e.g. "render.spp" = 4
+    [calib]                         # extra keyword options for calib.calibrate, per model
+    ame = { }
+
+A plain scene file (SPEC 4) is also accepted as a config: the lens is then the scene's own
+(its `lens` key), else pancam_like.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import platform
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+import lens_models as lm
+from calib.tables import write_table
+
+CONFIG_KEYS = {"lens", "scene", "models", "central_order", "corners", "compare_seeded", "noise_px",
+               "held_out_every", "shift_scale", "scene_overrides", "calib", "seed"}
+CORNER_SOURCES = ("blind", "seeded", "truth")
+
+
+class ConfigError(lm.HhcalError):
+    """A bad study config: one line, names the key."""
+
+
+@dataclasses.dataclass
+class StudyConfig:
+    lens: str | None = None                        # None: the scene's lens, else pancam_like
+    scene: object = "scenes/synth_default.toml"   # path, or a scene dict
+    models: tuple = ("ocam", "ame")
+    central_order: int = 4
+    corners: str = "blind"
+    compare_seeded: bool = False
+    noise_px: float = 0.0
+    held_out_every: int = 5
+    shift_scale: float = 1.0
+    scene_overrides: dict = dataclasses.field(default_factory=dict)
+    calib: dict = dataclasses.field(default_factory=dict)
+    seed: int | None = None                        # overrides the scene's seed
+
+    def validate(self):
+        if self.corners not in CORNER_SOURCES:
+            raise ConfigError(f"corners = {self.corners!r}: expected one of {', '.join(CORNER_SOURCES)}")
+        bad = [m for m in self.models if m not in ("ocam", "ame", "kb", "pinhole")]
+        if bad or not self.models:
+            raise ConfigError(f"models = {list(self.models)}: each must be ocam, ame, kb or pinhole")
+        if not (isinstance(self.central_order, int) and 2 <= self.central_order <= 10):
+            raise ConfigError(f"central_order = {self.central_order!r}: an integer in 2..10")
+        if self.noise_px < 0 or not np.isfinite(self.noise_px):
+            raise ConfigError(f"noise_px = {self.noise_px!r}: must be >= 0")
+        if self.held_out_every < 0 or self.held_out_every == 1:
+            raise ConfigError(f"held_out_every = {self.held_out_every}: 0 (none) or >= 2")
+        if not np.isfinite(self.shift_scale) or self.shift_scale < 0:
+            raise ConfigError(f"shift_scale = {self.shift_scale!r}: must be >= 0")
+        return self
+
+
+def load_config(path) -> StudyConfig:
+    """A study config file, or a plain scene file (then the lens is pancam_like)."""
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not a TOML file ({exc})") from None
+    if "board" in d or "poses" in d:          # a scene file
+        return StudyConfig(scene=str(path)).validate()
+    unknown = sorted(set(d) - CONFIG_KEYS)
+    if unknown:
+        raise ConfigError(f"{path}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(CONFIG_KEYS))})")
+    if "scene" in d:
+        scene = Path(d["scene"])
+        d["scene"] = str(scene if scene.is_absolute() else path.parent / scene)
+    if "models" in d:
+        d["models"] = tuple(d["models"])
+    return StudyConfig(**d).validate()
+
+
+# --- the truth lens and the scene of a study ------------------------------------------------
+def truth_lens(cfg: StudyConfig, scene=None):
+    """The study's truth lens (unscaled): the config's, else the scene's, else pancam_like."""
+    spec = cfg.lens or (scene.lens if scene is not None and scene.lens else "pancam_like")
+    m = lm.resolve(spec)
+    if cfg.shift_scale != 1.0:
+        if m.model_name != "ame":
+            raise ConfigError(f"shift_scale = {cfg.shift_scale}: needs an ame truth lens, {spec!r} is {m.model_name}")
+        d = lm.to_dict(m)
+        d["ame"]["b2"] *= cfg.shift_scale
+        d["ame"]["c2"] *= cfg.shift_scale
+        d["name"] = f"{m.name} shift x{cfg.shift_scale:g}"
+        m = lm.from_dict(d)
+    return m
+
+
+def scene_dict(cfg: StudyConfig) -> dict:
+    if isinstance(cfg.scene, dict):
+        d = copy.deepcopy(cfg.scene)
+    else:
+        path = Path(cfg.scene)
+        try:
+            d = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not a TOML file ({exc})") from None
+    for key, value in cfg.scene_overrides.items():
+        *parents, leaf = key.split(".")
+        node = d
+        for p in parents:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"scene_overrides: {key!r} does not name a scene table")
+        node[leaf] = value
+    if cfg.seed is not None:
+        d["seed"] = int(cfg.seed)
+    return d
+
+
+# --- corners ---------------------------------------------------------------------------------
+def add_noise(corners, sigma: float, seed: int):
+    """Gaussian corner noise (px per coordinate), reproducible from the seed."""
+    if sigma <= 0:
+        return corners
+    out = corners.copy()
+    rng = np.random.default_rng([int(seed), 0x6e6f697365])
+    out["u"] = out["u"] + rng.normal(0.0, sigma, len(out))
+    out["v"] = out["v"] + rng.normal(0.0, sigma, len(out))
+    return out
+
+
+def split_held_out(corners, every: int):
+    if every <= 0:
+        return corners, corners.iloc[0:0]
+    held = (corners["pose"].to_numpy() % every) == every - 1
+    return corners[~held].reset_index(drop=True), corners[held].reset_index(drop=True)
+
+
+def _progress(msg: str, quiet: bool):
+    if not quiet:
+        print(f"hhcal: {msg}", file=sys.stderr, flush=True)
+
+
+def versions() -> dict:
+    import cv2
+    import drjit
+    import mitsuba
+    import scipy
+
+    out = {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+           "opencv": cv2.__version__, "mitsuba": mitsuba.__version__, "drjit": drjit.__version__}
+    try:
+        import subprocess
+
+        root = Path(__file__).resolve().parents[1]
+        out["hhcal_commit"] = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                                             capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        out["hhcal_commit"] = "unknown"
+    return out
+
+
+# --- the study ---------------------------------------------------------------------------------
+def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False) -> dict:
+    """Run one study into out_dir; returns the summary (also written as summary.json)."""
+    from harness.render import truth_table
+    from harness.scene import generate_poses, load_scene
+    from reports.report import write_report
+
+    import calib
+
+    cfg.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    scene = load_scene(scene_dict(cfg))
+    lens = scene.lens_for_render(truth_lens(cfg, scene))   # the truth, scaled as the scene renders it
+
+    t0 = time.perf_counter()
+    detector = {}
+    if cfg.corners == "truth":
+        truth = truth_table(lens, scene, generate_poses(scene, lens))
+        write_table(truth, out / "truth.csv")
+        detected = {"truth": truth[truth["visible"] > 0].reset_index(drop=True)}
+    else:
+        from harness.dataset import load_dataset
+        from harness.detect import detect_dataset
+        from harness.render import render_dataset
+
+        _progress("render (cached when unchanged)", quiet)
+        ds_dir = render_dataset(lens, scene, out / "dataset", progress=not quiet)
+        truth = load_dataset(ds_dir).truth
+        timings["render_s"] = time.perf_counter() - t0
+        detected = {}
+        modes = [cfg.corners] + (["seeded"] if cfg.compare_seeded and cfg.corners != "seeded" else [])
+        for mode in modes:
+            t1 = time.perf_counter()
+            _progress(f"detect ({mode})", quiet)
+            corners, report = detect_dataset(ds_dir, mode=mode)
+            write_table(corners, out / f"corners_{mode}.csv")
+            write_table(report, out / f"detect_{mode}_images.csv")
+            detected[mode] = corners
+            detector[mode] = detector_figures(corners, truth, out / "detect" / mode)
+            timings[f"detect_{mode}_s"] = time.perf_counter() - t1
+    fit_corners = add_noise(detected[cfg.corners], cfg.noise_px, scene.seed)
+    write_table(fit_corners, out / "corners_fit.csv")
+    train, held = split_held_out(fit_corners, cfg.held_out_every)
+
+    results = {}
+    for model in cfg.models:
+        t1 = time.perf_counter()
+        _progress(f"calibrate {model} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
+        opts = dict(cfg.calib.get(model, {}))
+        order = cfg.central_order if model in ("ocam", "ame") else None
+        res = calib.calibrate(train, model, lens.image_size, order=order, **opts)
+        results[model] = out / f"{model}.toml"
+        calib.write_result(res, results[model])
+        timings[f"calibrate_{model}_s"] = time.perf_counter() - t1
+    _progress("compare with truth and write the report", quiet)
+    t1 = time.perf_counter()
+    held_out = {m: held for m in results} if len(held) else None
+    summary = write_report(out, truth=lens, results=results, held_out=held_out, timings=timings,
+                           versions=versions())
+    timings["report_s"] = time.perf_counter() - t1
+    timings["total_s"] = time.perf_counter() - t0
+    summary["timings"] = timings
+    summary["detector"] = detector
+    summary["study"] = dataclasses.asdict(cfg) | {"scene": scene.to_dict(), "lens": lens.name}
+    lm.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_json_default) + "\n")
+    return summary
+
+
+def detector_figures(corners, truth, out_dir) -> dict:
+    """Detected minus truth for one detection run: the per-zenith report and headline numbers."""
+    from harness.detect_report import write_zenith_report, zenith_report
+
+    zr = zenith_report(corners, truth)
+    write_zenith_report(zr, out_dir)
+    m = corners.merge(truth[["pose", "corner", "u", "v"]], on=["pose", "corner"], suffixes=("", "_true"))
+    du, dv = m["u"] - m["u_true"], m["v"] - m["v_true"]
+    n_vis = int((truth["visible"] > 0).sum())
+    return {"rms_coord_px": float(np.sqrt(np.mean(du ** 2 + dv ** 2) / 2)) if len(m) else float("nan"),
+            "detected": int(len(m)), "visible": n_vis,
+            "detection_rate": float(len(m) / n_vis) if n_vis else float("nan")}
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

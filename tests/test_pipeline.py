@@ -1,0 +1,64 @@
+"""The study pipeline's own pieces: configs, truth lens, corner noise, hold-out split."""
+import numpy as np
+import pandas as pd
+import pytest
+
+import lens_models as lm
+from harness.pipeline import (ConfigError, StudyConfig, add_noise, load_config, scene_dict, split_held_out,
+                              truth_lens)
+from lens_models.examples import example_lens
+from tests.conftest import ROOT
+
+
+def test_default_bench_config_loads():
+    cfg = load_config(ROOT / "scenes" / "bench_default.toml")
+    assert cfg.models == ("ocam", "ame")
+    assert (ROOT / "scenes" / "synth_default.toml").samefile(cfg.scene)
+
+
+@pytest.mark.parametrize("text, reason", [
+    ('lens = "pancam_like"\nmodles = ["ocam"]\n', "unknown key 'modles'"),
+    ('corners = "magic"\n', "corners = 'magic'"),
+    ('models = ["ocam", "zeiss"]\n', "models = "),
+    ('central_order = 1\n', "central_order = 1"),
+    ('noise_px = -0.1\n', "noise_px = -0.1"),
+    ('held_out_every = 1\n', "held_out_every = 1"),
+    ('lens = \n', "not a TOML file"),
+])
+def test_bad_configs_name_the_key(tmp_path, text, reason):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=reason.replace("(", r"\(").replace("[", r"\[")):
+        load_config(f)
+
+
+def test_shift_scale_multiplies_the_pupil_only(tmp_path):
+    base = lm.builtin("pancam_strong")
+    m = truth_lens(StudyConfig(lens="pancam_strong", shift_scale=2.5))
+    assert m.b2 == pytest.approx(2.5 * base.b2, rel=1e-15) and m.c2 == pytest.approx(2.5 * base.c2, rel=1e-15)
+    assert np.array_equal(m.poly, base.poly) and m.hh.tolist() == base.hh.tolist()
+    with pytest.raises(ConfigError, match="needs an ame truth"):
+        lm.save(example_lens("ocam"), tmp_path / "ocam.toml")
+        truth_lens(StudyConfig(lens=str(tmp_path / "ocam.toml"), shift_scale=2.0))
+
+
+def test_scene_overrides_and_seed():
+    d = scene_dict(StudyConfig(scene={"seed": 1, "render": {"spp": 16}},
+                               scene_overrides={"render.spp": 4, "poses.count": 7}, seed=9))
+    assert d == {"seed": 9, "render": {"spp": 4}, "poses": {"count": 7}}
+
+
+def test_noise_is_reproducible_and_has_the_asked_sigma():
+    c = pd.DataFrame({"pose": np.repeat(np.arange(200), 50), "u": 0.0, "v": 0.0})
+    a, b = add_noise(c, 0.3, seed=4), add_noise(c, 0.3, seed=4)
+    assert a.equals(b) and not a.equals(add_noise(c, 0.3, seed=5))
+    sd = np.std(np.concatenate([a["u"], a["v"]]))
+    assert abs(sd / 0.3 - 1) < 4 / np.sqrt(2 * len(c))      # 4 sigma of the sample SD
+    assert add_noise(c, 0.0, seed=4) is c
+
+
+def test_held_out_split_is_by_pose():
+    c = pd.DataFrame({"pose": np.repeat(np.arange(10), 3)})
+    train, held = split_held_out(c, 5)
+    assert sorted(held["pose"].unique()) == [4, 9]
+    assert set(train["pose"]).isdisjoint(held["pose"]) and len(train) + len(held) == len(c)
