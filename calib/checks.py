@@ -55,7 +55,8 @@ def check_corners(corners, image_size, min_views=MIN_VIEWS) -> pd.DataFrame:
         raise CalibError("board points must be planar (Z = 0 in the board frame, SPEC 1)")
     w, h = image_size
     u, v = df["u"].to_numpy(), df["v"].to_numpy()
-    out = (u < -0.5) | (u > w - 0.5) | (v < -0.5) | (v > h - 0.5)
+    m = max(2.0, 0.01 * max(w, h))        # a detection may sit a little past the edge, a wrong size far
+    out = (u < -0.5 - m) | (u > w - 0.5 + m) | (v < -0.5 - m) | (v > h - 0.5 + m)
     if out.any():
         raise CalibError(f"{int(out.sum())} corners lie outside the {w}x{h} image (wrong --image-size?)")
     counts = df.groupby("pose")["corner"].transform("size")

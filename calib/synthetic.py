@@ -45,8 +45,8 @@ def _pose_for(direction, distance, tilt, roll, center_b):
 
 def generate_poses(lens, count, rng, *, inner=(9, 6), square_mm=100.0, zenith_deg=(0.0, 135.0),
                    distance_mm=(900.0, 2500.0), tilt_deg=(0.0, 50.0), mode="uniform",
-                   near_mm=(400.0, 700.0), far_mm=(3000.0, 6000.0), max_tries=200) -> pd.DataFrame:
-    """Poses (POSE_COLUMNS) whose every corner the lens sees inside its image."""
+                   near_mm=(400.0, 700.0), far_mm=(3000.0, 6000.0), margin_px=3.0, max_tries=200) -> pd.DataFrame:
+    """Poses (POSE_COLUMNS) whose every corner the lens sees at least margin_px inside its image."""
     Xb = board_points(inner, square_mm)
     center_b = Xb.mean(axis=0)
     z_lo, z_hi = np.radians(zenith_deg[0]), np.radians(min(zenith_deg[1], lens.max_zenith_deg))
@@ -68,7 +68,8 @@ def generate_poses(lens, count, rng, *, inner=(9, 6), square_mm=100.0, zenith_de
                     tilt = np.radians(rng.uniform(*tilt_deg))
                     R, t = _pose_for(direction, dist, tilt, rng.uniform(0, 2 * np.pi, 2), center_b)
                     q, ok = lens.project(Xb @ R.T + t)
-                    if ok.all() and lens.in_sensor(q).all():
+                    w, h = lens.image_size
+                    if ok.all() and np.all((q >= margin_px - 0.5) & (q <= np.array([w, h]) - 0.5 - margin_px)):
                         found.append((R, t))
                         break
             if len(found) == len(dists):
