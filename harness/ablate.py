@@ -389,7 +389,7 @@ def _effective(levels: dict, study: dict, scene: dict) -> dict:
         "ame_variant": levels.get("ame_variant", "both"), "rho_s": levels.get("rho_s", "optimised"),
         "noise_px": study["noise_px"], "corners": study["corners"], "spp": scene["render"]["spp"],
         "n_poses": p["count"], "distance_mm": levels.get("distance_mm", ranges), "pose_mode": p["mode"],
-        "lens": study["lens"], "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
+        "lens": study["lens"] or scene.get("lens") or "pancam_like", "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
     }
     eff["distance_ranges_mm"] = ranges
     eff["distance_spread"] = max(r[1] for r in ranges) / min(r[0] for r in ranges)
@@ -413,12 +413,21 @@ def _json_default(o):
 
 
 def cell_id(study: dict) -> str:
-    """Content hash of a cell: the truth lens's parameters, the normalised scene and every study key."""
-    from harness.pipeline import StudyConfig, truth_lens
-
+    """Content hash of a cell: the truth lens's parameters (as observed), the normalised scene and
+    every study key."""
     key = dict(study)
-    key["lens"] = lm.to_dict(truth_lens(StudyConfig(**_study_kwargs(study))))
+    key["lens"] = lm.to_dict(observed_truth(study))
     return hashlib.sha256(_canonical({"cell_version": CELL_VERSION, "study": key}).encode()).hexdigest()[:16]
+
+
+def observed_truth(study: dict):
+    """The truth lens the corners see: the study's (or the scene's) lens, shift-scaled, scaled as the
+    scene renders it (exactly what harness.pipeline.run_study uses)."""
+    from harness.pipeline import StudyConfig, truth_lens
+    from harness.scene import load_scene
+
+    scene = load_scene(study["scene"])
+    return scene.lens_for_render(truth_lens(StudyConfig(**_study_kwargs(study)), scene))
 
 
 def _study_kwargs(study: dict) -> dict:
@@ -434,7 +443,7 @@ def make_study(sweep: Sweep, levels: dict, seed: int, base_scene: dict) -> dict:
 
     allv = {**sweep.constants, **levels}
     defaults = StudyConfig()
-    cfg = StudyConfig(lens=allv.get("lens", defaults.lens), scene=base_scene,
+    cfg = StudyConfig(lens=allv.get("lens", defaults.lens), scene=base_scene,  # None: the scene's lens
                       models=tuple(sweep.base.get("models", defaults.models)),
                       central_order=allv.get("central_order", defaults.central_order),
                       corners=allv.get("corners", defaults.corners),
@@ -445,10 +454,9 @@ def make_study(sweep: Sweep, levels: dict, seed: int, base_scene: dict) -> dict:
                       scene_overrides=dict(sweep.scene_overrides), seed=seed)
     try:
         cfg.validate()
-        truth = truth_lens(cfg)
         scene = apply_pose_factors(scene_dict(cfg), allv)
         sc = Scene(scene, "scene")
-        observed = sc.lens_for_render(truth) if cfg.corners != "truth" else truth   # the lens the corners see
+        observed = sc.lens_for_render(truth_lens(cfg, sc))   # the truth as the corners see it
         sc.validate(observed)
     except (ConfigError, SceneError) as exc:
         raise SweepError(str(exc)) from None
@@ -738,11 +746,24 @@ def summary_row(s: dict) -> dict:
         for k in ("converged", "iterations", "rho_s"):
             if k in fit:
                 row[f"fit_{k}_{label}"] = fit[k]
+    for mode, det in (s.get("detector") or {}).items():
+        for k in ("rms_coord_px", "detection_rate"):
+            if k in det:
+                row[f"detector_{k}_{mode}"] = det[k]
     pupil = s.get("pupil") or {}
     for k in PUPIL_KEYS:
         if k in pupil and _scalar(pupil[k]):
             row[f"pupil_{k}"] = pupil[k]
     return row
+
+
+def corner_noise(row: dict) -> float:
+    """The corner error the fits see (px per coordinate): noise_px, combined with the detector's
+    error against truth for rendered corners."""
+    if row["corners"] == "truth":
+        return float(row["noise_px"])
+    det = row.get(f"detector_rms_coord_px_{row['corners']}")
+    return math.hypot(det, row["noise_px"]) if det is not None and math.isfinite(det) else math.nan
 
 
 def factor_columns(c: Cell) -> dict:
@@ -770,7 +791,9 @@ def write_results(sweep: Sweep, cells: list, out: Path) -> pd.DataFrame:
         s = read_summary(out / "cells" / c.id)
         if s is None:
             continue
-        rows.append({**factor_columns(c), **summary_row(s)})
+        row = {**factor_columns(c), **summary_row(s)}
+        row["corner_noise_px"] = corner_noise(row)
+        rows.append(row)
         times.append({"cell_id": c.id, **{k: v for k, v in (s.get("timings") or {}).items() if _scalar(v)}})
     cols = list(dict.fromkeys(k for r in rows for k in r))
     df = pd.DataFrame(rows, columns=cols or ["cell_id", "seed", *FACTORS])

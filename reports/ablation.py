@@ -14,10 +14,11 @@ written as DIR/aggregate.csv. Figures (PNG beside the tables):
 
 The shift at which the central model's error exceeds the detector noise: for each
 combination of the other factors, the mean central residual RMS (per coordinate) against
-shift_scale, linearly interpolated where it first rises above the noise level. The noise
-level is noise_px for corners = "truth" (the Gaussian sigma added per coordinate), and
-otherwise the mean AME residual RMS of the same combination (AME is the truth's family, so
-its residual is the detector's noise floor). When the central residual is already above the
+shift_scale, linearly interpolated where it first rises above the noise level: the mean
+corner_noise_px of the combination (results.csv: noise_px for corners = "truth", the Gaussian
+sigma added per coordinate; for rendered corners the detector's RMS error against truth
+combined with noise_px), or, where that is zero or unknown, the mean AME residual RMS (AME is
+the truth's family, so its residual is the noise floor). When the central residual is already above the
 noise at the smallest shift (the central polynomial cannot fit the two-region lens even
 without a pupil shift) the crossing is reported as "<= smallest shift", and when it never
 rises above it as "> largest shift". Note: a central fit's residual also sits below the
@@ -104,10 +105,11 @@ def crossing_shifts(df: pd.DataFrame) -> list[dict]:
     out = []
     for key, g in groups:
         key = key if isinstance(key, tuple) else (key,)
-        m = g.groupby("shift_scale", sort=True)[["rms_central", "rms_ame", "noise_px"]].mean()
-        truth_corners = (g["corners"] == "truth").all() if "corners" in g else False
-        noise = float(g["noise_px"].iloc[0]) if truth_corners and g["noise_px"].iloc[0] > 0 else float(m["rms_ame"].mean())
-        source = "noise_px" if truth_corners and g["noise_px"].iloc[0] > 0 else "mean AME residual"
+        m = g.groupby("shift_scale", sort=True)[["rms_central", "rms_ame"]].mean()
+        noise = float(g["corner_noise_px"].mean()) if "corner_noise_px" in g else math.nan
+        source = "corner noise"
+        if not (np.isfinite(noise) and noise > 0):
+            noise, source = float(m["rms_ame"].mean()), "mean AME residual"
         x, y = m.index.to_numpy(float), m["rms_central"].to_numpy(float)
         value, status = _interp_crossing(x, y, noise)
         out.append({**dict(zip(others, key)), "noise_level_px": noise, "noise_source": source,
@@ -225,9 +227,8 @@ def figures(df: pd.DataFrame, agg: pd.DataFrame, out: Path, models) -> dict:
     """{caption: file} for every figure the table supports."""
     labels = _labels(df, models)
     figs = {}
-    noise = df["noise_px"].iloc[0] if "noise_px" in df and df["noise_px"].nunique() == 1 else None
-    truth = "corners" in df and (df["corners"] == "truth").all()
-    hline = (float(noise), f"corner noise {noise:g} px") if truth and noise else None
+    noise = df["corner_noise_px"].mean() if "corner_noise_px" in df else math.nan
+    hline = (float(noise), f"corner noise {noise:.3g} px") if np.isfinite(noise) and noise > 0 else None
     for x in NUMERIC_X:
         if x not in varying(df):
             continue

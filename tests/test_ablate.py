@@ -24,7 +24,7 @@ SCENE = ROOT / "scenes" / "ci_small.toml"
 
 
 def sweep_text(factors: str, extra: str = "", seeds="[1, 2]") -> str:
-    return (f'lens = "pancam_like@0.25"\nscene = "{SCENE}"\nseeds = {seeds}\ncorners = "truth"\n'
+    return (f'lens = "pancam_like"\nscene = "{SCENE}"\nseeds = {seeds}\ncorners = "truth"\n'
             f'noise_px = 0.1\nheld_out_every = 0\n{extra}\n[factors]\n{factors}\n')
 
 
@@ -187,11 +187,11 @@ def test_results_table_is_tidy_and_timings_are_apart(tmp_path):
 # --- the real pipeline ---------------------------------------------------------------------------
 
 def central_truth_lens(path: Path) -> str:
-    """pancam_strong at 512 px without the hyper-hemispherical polynomial: its only non-centrality is
+    """pancam_strong (the scene scales it to 512 px) without the hyper-hemispherical polynomial: its only non-centrality is
     the pupil shift, so at shift scale 0 it is exactly a central ocam lens of order 4."""
-    d = lm.to_dict(lm.resolve("pancam_strong@0.25"))
+    d = lm.to_dict(lm.resolve("pancam_strong"))
     d["ame"]["hh"] = [0.0, 0.0]
-    d["name"] = "pancam_strong@0.25 single polynomial"
+    d["name"] = "pancam_strong single polynomial"
     lm.save(lm.from_dict(d), path)
     return str(path)
 
@@ -206,9 +206,9 @@ def shift_sweep(tmp_path_factory):
     checks below."""
     tmp = tmp_path_factory.mktemp("shift")
     lens = central_truth_lens(tmp / "lens.toml")
-    rho_s = lm.load(lens).rho_s
+    rho_s = lm.load(lens).rho_s * 0.25                     # as the scene (image_scale 0.25) renders it
     text = sweep_text("shift_scale = [0.0, 0.5, 1.0, 2.0]", FAST % rho_s, seeds="[5]").replace(
-        '"pancam_like@0.25"', '"lens.toml"')
+        '"pancam_like"', '"lens.toml"')
     (tmp / "sweep.toml").write_text(text)
     rc = hhcal(["ablate", "--sweep", str(tmp / "sweep.toml"), "--out", str(tmp / "out"), "--workers", "2", "--quiet"])
     return ablate.load_sweep(tmp / "sweep.toml"), tmp, rc
@@ -231,7 +231,7 @@ def test_pipeline_shift_zero_matches_central_and_central_error_grows(shift_sweep
     assert np.all(np.diff(df["angle_p95_deg_ocam"].to_numpy()) > 0)      # so do the central ray errors
     c = pd.read_csv(tmp / "out" / "crossing.csv")
     assert len(c) == 1 and c["status"][0] == "crossed" and 0 < c["crossing_shift"][0] < 1
-    assert "exceeds the noise 0.1 px (noise_px) at shift scale" in (tmp / "out" / "report.md").read_text()
+    assert "exceeds the noise 0.1 px (corner noise) at shift scale" in (tmp / "out" / "report.md").read_text()
 
 
 def test_dask_local_cluster_matches_local_pool(shift_sweep, tmp_path):
