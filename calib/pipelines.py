@@ -41,7 +41,7 @@ class Options:
     max_iter: int = 200
     center_search: bool = True
     rho_s: float | None = None       # ame: fixed rho_s (px) instead of the search
-    rho_s_grid: int = 7              # ame: grid points of the rho_s search before Brent
+    rho_s_grid: int = 9              # ame: grid of the rho_s search (walked downhill from its middle)
     search_iter: int = 25            # ame: iteration cap of each fit inside the rho_s search
     pupil_bound_mm: float = 50.0     # ame: |pupil shift| at the outermost corner bounded by this
     alternations: int = 2            # ame: extrinsic / intrinsic alternations before the joint fit
@@ -87,11 +87,15 @@ def _say(opts, msg):
         print(f"calibrate: {msg}", file=sys.stderr, flush=True)
 
 
-def _run(problem, x0, free_intr, poses_free, opts, stages, name, lower=None, upper=None, max_iter=None):
+STAGE_FTOL = 1e-6     # intermediate stages only bring the next one into its basin
+
+
+def _run(problem, x0, free_intr, poses_free, opts, stages, name, lower=None, upper=None, max_iter=None,
+         ftol=1e-12):
     free = np.concatenate([free_intr, np.full(6 * problem.K, bool(poses_free))])
     t0 = time.perf_counter()
-    res = solve(problem, x0, free=free, lower=lower, upper=upper, loss=opts.loss, f_scale=opts.f_scale, group=2, n_global=problem.P, block=6,
-                max_iter=max_iter or opts.max_iter)
+    res = solve(problem, x0, free=free, lower=lower, upper=upper, loss=opts.loss, f_scale=opts.f_scale, group=2,
+                n_global=problem.P, block=6, max_iter=max_iter or opts.max_iter, ftol=ftol)
     rms = np.sqrt(res.ssr / max(res.residuals.size, 1)) if np.isfinite(res.ssr) else np.inf
     stages.append({"stage": name, "iterations": res.iterations, "rms_coord": float(rms), "converged": res.converged,
                    "seconds": time.perf_counter() - t0})
@@ -132,7 +136,7 @@ def fit_ocam(obs, image_size, order, opts) -> Fit:
     free[6] = False                                     # a1 = 0 (OCamCalib)
     stages = []
     x0 = prob.pack(intr0, init.rvecs, init.tvecs)
-    r1 = _run(prob, x0, free & False, True, opts, stages, "ocam poses", max_iter=30)
+    r1 = _run(prob, x0, free & False, True, opts, stages, "ocam poses", max_iter=30, ftol=STAGE_FTOL)
     _require_start(r1, "ocam refinement")
     r2 = _run(prob, r1.x, free, True, opts, stages, "ocam joint")
     names = OcamModel(image_size, intr0[:2], intr0[2:5], intr0[5:], WORK_ZENITH, check=False).param_names
@@ -191,12 +195,13 @@ class _AmeSearch:
         lo, hi = self.bounds(prob, rho_s)
         o, st = self.opts, self.stages
         x = self.x_central = x_central
+        tol = dict(ftol=STAGE_FTOL, max_iter=o.search_iter)
         if self.pupil:
-            x = _run(prob, x, self.free(hh=False), False, o, st, "ame intrinsics + pupil", lo, hi).x
-        x = _run(prob, x, self.free(), False, o, st, "ame intrinsics + hh extension", lo, hi).x
+            x = _run(prob, x, self.free(hh=False), False, o, st, "ame intrinsics + pupil", lo, hi, **tol).x
+        x = _run(prob, x, self.free(), False, o, st, "ame intrinsics + hh extension", lo, hi, **tol).x
         for k in range(o.alternations):
-            x = _run(prob, x, self.free() & False, True, o, st, f"ame extrinsics {k + 1}", lo, hi).x
-            x = _run(prob, x, self.free(), False, o, st, f"ame intrinsics {k + 1}", lo, hi).x
+            x = _run(prob, x, self.free() & False, True, o, st, f"ame extrinsics {k + 1}", lo, hi, **tol).x
+            x = _run(prob, x, self.free(), False, o, st, f"ame intrinsics {k + 1}", lo, hi, **tol).x
         res = _run(prob, x, self.free(), True, o, st, "ame joint", lo, hi)
         self.cache[float(rho_s)] = (res, prob, lo, hi)
         return res
@@ -212,7 +217,7 @@ class _AmeSearch:
         label = f"ame{'' if self.pupil else ' no-pupil'} at rho_s {rho_s:.4f}"
         # the neighbour's polynomial re-fitted to this rho_s first (poses held), then everything
         r0 = _run(prob, np.clip(x0, lo, hi), self.free(), False, self.opts, self.stages, label + ": intrinsics", lo, hi,
-                  max_iter=self.opts.search_iter)
+                  max_iter=self.opts.search_iter, ftol=STAGE_FTOL)
         x1 = r0.x if np.isfinite(r0.cost) else np.clip(x0, lo, hi)
         res = _run(prob, x1, self.free(), True, self.opts, self.stages, label + ": joint", lo, hi,
                    max_iter=self.opts.search_iter)
@@ -229,10 +234,18 @@ class _AmeSearch:
         return res.cost if np.isfinite(res.cost) else np.inf
 
     def search(self, grid, start_index):
-        """Joint fits on the grid, outward from the heuristic's rho_s; (best rho_s, its bracket)."""
-        order = sorted(range(len(grid)), key=lambda i: abs(i - start_index))
-        costs = np.array([self.cost(grid[i]) for i in order])[np.argsort(order)]
-        k = int(np.argmin(costs))
+        """Walk the grid downhill from the heuristic's rho_s (each point a warm-started joint fit)
+        until both neighbours cost more; (best rho_s, its bracket). Far, poor cells are never fitted."""
+        k = start_index
+        cost = {k: self.cost(grid[k])}
+        while True:
+            for j in (k - 1, k + 1):
+                if 0 <= j < len(grid) and j not in cost:
+                    cost[j] = self.cost(grid[j])
+            best = min(cost, key=cost.get)
+            if best == k:
+                break
+            k = best
         return float(grid[k]), (float(grid[max(k - 1, 0)]), float(grid[min(k + 1, len(grid) - 1)]))
 
     def refine(self, x0, rho_s, bracket, lo, hi, label):
@@ -368,7 +381,7 @@ def fit_kb(obs, image_size, order, opts) -> Fit:
     free = np.ones(8, bool)
     stages = []
     x0 = prob.pack(intr0, init.rvecs, init.tvecs)
-    r1 = _run(prob, x0, free & False, True, opts, stages, "kb poses", max_iter=30)
+    r1 = _run(prob, x0, free & False, True, opts, stages, "kb poses", max_iter=30, ftol=STAGE_FTOL)
     _require_start(r1, "kb refinement")
     r2 = _run(prob, r1.x, free, True, opts, stages, "kb joint")
     return Fit(prob, r2, KbModel.param_names, free,
@@ -388,7 +401,7 @@ def fit_pinhole(obs, image_size, order, opts) -> Fit:
     free = np.ones(9, bool)
     stages = []
     x0 = prob.pack(intr0, rv, tv)
-    r1 = _run(prob, x0, free & False, True, opts, stages, "pinhole poses", max_iter=30)
+    r1 = _run(prob, x0, free & False, True, opts, stages, "pinhole poses", max_iter=30, ftol=STAGE_FTOL)
     _require_start(r1, "pinhole refinement")
     r2 = _run(prob, r1.x, free, True, opts, stages, "pinhole joint")
     return Fit(prob, r2, PinholeModel.param_names, free,

@@ -1,0 +1,85 @@
+"""Is the pupil shift observable? AME's pupil figures and the nested no-pupil test (issue 8).
+
+pancam_strong scaled to 512 px, corner noise 0.05 px. Near-and-far poses: each line of sight
+seen at 0.4-0.7 m and again at 3-6 m (SPEC 11). The 20-trial checks hold rho_s at the truth's
+value (the spread and the reported std are then both conditional on rho_s) to stay fast; the
+single full-pipeline checks search rho_s.
+"""
+import numpy as np
+import pytest
+
+import calib
+import lens_models as lm
+from calib.gauge import gauge_fixed
+from calib.synthetic import corners_for, generate_poses, synthetic_set
+from lens_models.examples import example_lens
+
+NOISE = 0.05
+NEAR_FAR = {"mode": "near_far"}
+NARROW = {"distance_mm": (1500.0, 3500.0)}
+
+
+def _strong():
+    b = lm.resolve("pancam_strong@0.25")
+    return lm.AmeModel(b.image_size, (256.3, 254.9), (1.002, 0.0015, 0.0), b.poly, b.rho_s, b.hh, 0.0, b.b2, b.c2,
+                       b.max_zenith_deg, name="strong")
+
+
+@pytest.fixture(scope="module")
+def near_far_fit():
+    truth = _strong()
+    _, corners = synthetic_set(truth, 40, 21, noise_px=NOISE, **NEAR_FAR)
+    return truth, calib.calibrate(corners, "ame", truth.image_size)
+
+
+def test_near_far_rejects_no_pupil_and_recovers_c2(near_far_fit):
+    truth, res = near_far_fit
+    f = res.fit
+    print("\n" + f["verdict"])
+    assert f["nested"]["p_value"] < 0.01 and f["nested"]["reject"]
+    c2, s = f["pupil"]["c2"], f["pupil"]["c2_std"]
+    assert abs(c2 - gauge_fixed(truth).c2) < 3 * s
+    assert f["verdict"].startswith("pupil shift measured")
+    assert set(f["pupil"]["corr_c2"]) == {"a0", "a2", "a3", "a4", "h3", "h4"}
+    assert len(f["rho_s_curve"]["rho_s"]) == len(f["rho_s_curve"]["rms_coord"]) >= 3
+    assert res.nested.fit["rms_coord"] > f["rms_coord"]
+
+
+def test_narrow_distance_range_leaves_pupil_poorly_constrained(near_far_fit):
+    truth, res_nf = near_far_fit
+    _, corners = synthetic_set(truth, 40, 21, noise_px=NOISE, **NARROW)
+    res = calib.calibrate(corners, "ame", truth.image_size)
+    print("\n" + res.fit["verdict"])
+    assert res.fit["pupil"]["c2_std"] > 3 * res_nf.fit["pupil"]["c2_std"]
+    assert res.fit["verdict"].startswith("pupil shift not constrained")
+
+
+def _trials(truth, n_trials, seed, **opts):
+    poses = generate_poses(truth, 30, np.random.default_rng(seed), **NEAR_FAR)
+    for k in range(n_trials):
+        corners = corners_for(truth, poses, np.random.default_rng(seed * 100 + k), NOISE)
+        yield calib.calibrate(corners, "ame", truth.image_size, **opts)
+
+
+def test_c2_std_matches_its_spread_over_20_trials():
+    truth = _strong()
+    c2, std = [], []
+    for res in _trials(truth, 20, 4, rho_s=truth.rho_s, nested=False):
+        c2.append(res.fit["pupil"]["c2"])
+        std.append(res.fit["pupil"]["c2_std"])
+    spread = np.sqrt(np.mean((np.array(c2) - truth.c2) ** 2))
+    print(f"\nc2 spread {spread:.3g}, mean reported std {np.mean(std):.3g} (ratio {spread / np.mean(std):.3f})")
+    assert abs(spread / np.mean(std) - 1) < 0.3
+
+
+def test_central_truth_false_alarms_controlled():
+    truth = example_lens("ocam").scaled(0.5)
+    rho_s = 0.7 * truth.rho_max
+    flags, verdicts = [], []
+    for res in _trials(truth, 20, 6, rho_s=rho_s):
+        flags.append(res.fit["nested"]["reject"])
+        verdicts.append(res.fit["verdict"])
+    print(f"\ncentral truth: no-pupil rejected at 1% in {sum(flags)} of 20 trials; e.g. {verdicts[0]}")
+    assert sum(flags) <= 1
+    # the verdict follows the test: "measured" exactly when the no-pupil model is rejected
+    assert [v.startswith("pupil shift measured") for v in verdicts] == flags
