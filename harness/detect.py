@@ -1,0 +1,672 @@
+"""Chessboard corner detection for hyper-hemispherical images (SPEC 6; issue 4).
+
+Two modes:
+
+- blind: find the board with no knowledge of the truth. OpenCV's findChessboardCornersSB
+  first (exhaustive + accuracy), then fallbacks where it fails (2x upsampling for small
+  squares, local contrast normalisation, the classic findChessboardCorners). The grid is
+  then given the board's ids (orientation, below), checked, and refined to subpixel.
+- seeded: start from given positions (the truth plus a random offset of seed_offset_px in a
+  random direction) and refine them the same way: separates detector error from model error.
+
+Ids are those of the board frame (fixed for the project): inner corners nx along X, ny along
+Y, id k = j*nx + i at (i*s, j*s, 0); the square diagonally before corner 0 is black; a
+one-square white border surrounds the squares. The board's +z axis points away from the
+camera (OpenCV's convention: a frontal board has R = I; harness.scene poses it so), so the
+image of the board frame is right-handed in (u, v): cross(dP/di, dP/dj) > 0 everywhere, past
+90 degrees too, since every lens here maps directions to the image without a mirror. A found
+grid is oriented in two steps: (1) mirror its i axis if its handedness is wrong; (2) choose
+between the grid and its half-turn from the colours of the squares (square (a, b), between
+corners a-1..a and b-1..b, is black iff a + b is even), each square judged against its
+neighbours so that shading and vignetting do not matter. A board with nx + ny even looks the
+same after a half-turn (any real 9 x 7-square board): its ids are then fixed by an image
+convention (corner 0 at the end of the grid's diagonal nearer the top-left) and the report
+says so; ids are then consistent up to that half-turn, which maps the board's corners onto
+themselves and so leaves a calibration unchanged. A grid whose colours or handedness cannot
+be read is rejected, as is a grid that continues past its outer corners (a larger board than
+the one given) or one whose rows jump.
+
+Subpixel refinement: cv2.cornerSubPix per corner with a window that follows the local
+spacing (a fixed fraction of the distance to the nearest grid neighbour), since the scale
+changes 4:1 inside one HH image; then a Foerstner estimate of each corner's uncertainty
+(sigma_px, per coordinate) from the same gradients.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+from scipy import ndimage
+
+from calib.tables import CORNER_COLUMNS, write_table
+from lens_models import HhcalError
+
+HANDEDNESS = 1.0            # sign of cross(dP/di, dP/dj) in (u, v): board +z away from the camera
+SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
+CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+WIN_FRACTION = 0.4          # cornerSubPix half-window as a fraction of the nearest-neighbour spacing
+WIN_MIN, WIN_MAX = 2, 20    # half-window bounds, px
+MIN_COLOUR_CONTRAST = 0.05  # median |square - its neighbours| as a fraction of the image's range
+PARITY_AGREEMENT = 0.9      # fraction of squares whose colour must fit one orientation
+MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
+IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
+REPORT_COLUMNS = ["pose", "path", "ok", "n_corners", "detector", "reason"]   # reason: why not, or a note
+
+
+class DetectError(HhcalError):
+    """Detection cannot run at all (bad folder, bad board description)."""
+
+
+class ImageError(Exception):
+    """One image cannot be used; the run goes on and the report gives the reason."""
+
+
+# --- the board -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Board:
+    nx: int                 # inner corners along X
+    ny: int                 # inner corners along Y
+    square_mm: float
+
+    def __post_init__(self):
+        if self.nx < 3 or self.ny < 3:
+            raise DetectError(f"a board needs at least 3 x 3 inner corners, got {self.nx} x {self.ny}")
+        if not (self.square_mm > 0 and math.isfinite(self.square_mm)):
+            raise DetectError(f"square size must be positive, got {self.square_mm}")
+
+    @classmethod
+    def from_squares(cls, squares, square_mm):
+        return cls(int(squares[0]) - 1, int(squares[1]) - 1, float(square_mm))
+
+    @property
+    def n(self) -> int:
+        return self.nx * self.ny
+
+    @property
+    def half_turn_symmetric(self) -> bool:
+        """A half-turn maps square parity a+b -> a+b+nx+ny: the board looks the same iff nx+ny is even."""
+        return (self.nx + self.ny) % 2 == 0
+
+    def points(self) -> np.ndarray:
+        """(n, 3) board-frame corner positions in id order k = j*nx + i."""
+        j, i = np.divmod(np.arange(self.n), self.nx)
+        return np.stack([i * self.square_mm, j * self.square_mm, np.zeros(self.n)], -1)
+
+
+# --- images ------------------------------------------------------------------------------------
+
+def read_image(path) -> np.ndarray:
+    """float32 grey image in [0, 1] (EXR, PNG, JPG, ...); ImageError with a reason if unusable."""
+    path = Path(path)
+    try:
+        from harness.dataset import read_image as dataset_read
+    except ImportError:
+        dataset_read = None
+    try:
+        if dataset_read is not None:
+            img = dataset_read(path)
+        else:
+            img = _read_image_local(path)
+    except ImageError:
+        raise
+    except Exception as exc:  # any reader failure is that image's reason, never the run's end
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ImageError(f"unreadable image ({msg})") from None
+    img = np.asarray(img, dtype=np.float32)
+    if img.ndim != 2 or min(img.shape) < 16:
+        raise ImageError(f"not a usable grey image (shape {img.shape})")
+    if not np.isfinite(img).all():
+        raise ImageError("image holds NaN or inf pixels")
+    return img
+
+
+def _read_image_local(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise ImageError("no such file")
+    if path.suffix.lower() == ".exr":
+        import OpenEXR
+
+        with OpenEXR.File(str(path)) as f:
+            ch = f.channels()
+            if "Y" in ch:
+                img = np.asarray(ch["Y"].pixels, dtype=np.float32)
+            elif "RGB" in ch:
+                rgb = np.asarray(ch["RGB"].pixels, dtype=np.float32)
+                img = rgb @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+            else:
+                names = [k for k in ch if k in ("R", "G", "B")]
+                if not names:
+                    raise ImageError(f"EXR without Y or RGB channels ({', '.join(ch)})")
+                img = np.mean([np.asarray(ch[k].pixels, np.float32) for k in names], axis=0)
+        return np.clip(img, 0.0, None)
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ImageError("unreadable image (not a picture cv2 can decode)")
+    if raw.ndim == 3:
+        raw = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2GRAY)
+    scale = 65535.0 if raw.dtype == np.uint16 else 255.0 if raw.dtype == np.uint8 else 1.0
+    return raw.astype(np.float32) / scale
+
+
+def to_uint8(img: np.ndarray) -> np.ndarray:
+    """8-bit copy for the OpenCV board finders, stretched between robust dark and bright levels."""
+    lo, hi = np.percentile(img, [0.5, 99.5])
+    if hi - lo < 1e-6:
+        hi = lo + 1e-6
+    return np.clip((img - lo) * (255.0 / (hi - lo)) + 0.5, 0, 255).astype(np.uint8)
+
+
+# --- finding the grid (blind) ------------------------------------------------------------------
+
+def _sb(img8, size):
+    ok, c = cv2.findChessboardCornersSB(img8, size, flags=SB_FLAGS)
+    return c.reshape(-1, 2).astype(np.float64) if ok else None
+
+
+def _classic(img8, size):
+    ok, c = cv2.findChessboardCorners(img8, size, flags=CLASSIC_FLAGS)
+    return c.reshape(-1, 2).astype(np.float64) if ok else None
+
+
+def _clahe(img8):
+    return cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(img8)
+
+
+def _upsampled(finder, factor=2):
+    def run(img8, size):
+        big = cv2.resize(img8, None, fx=factor, fy=factor, interpolation=cv2.INTER_CUBIC)
+        c = finder(big, size)
+        return None if c is None else (c + 0.5) / factor - 0.5  # pixel centres at integers
+    return run
+
+
+# (name, preprocessing, finder): tried in order until one finds the whole grid
+FINDERS = (
+    ("sb", None, _sb),
+    ("sb-clahe", _clahe, _sb),
+    ("sb-x2", None, _upsampled(_sb)),
+    ("classic", None, _classic),
+    ("classic-x2", _clahe, _upsampled(_classic)),
+)
+
+
+def find_grid(img8: np.ndarray, board: Board, finders=FINDERS):
+    """First finder that returns the full nx x ny grid: (grid (ny, nx, 2), name) or (None, tried)."""
+    size = (board.nx, board.ny)
+    for name, pre, finder in finders:
+        c = finder(pre(img8) if pre else img8, size)
+        if c is not None and len(c) == board.n:
+            return c.reshape(board.ny, board.nx, 2), name
+    return None, "+".join(n for n, _, _ in finders)
+
+
+# --- orientation and checks --------------------------------------------------------------------
+
+def grid_handedness(grid: np.ndarray) -> np.ndarray:
+    """Sign of cross(dP/di, dP/dj) for every cell of a (ny, nx, 2) grid."""
+    di = grid[:-1, 1:] - grid[:-1, :-1]
+    dj = grid[1:, :-1] - grid[:-1, :-1]
+    return np.sign(di[..., 0] * dj[..., 1] - di[..., 1] * dj[..., 0])
+
+
+def extend_grid(grid: np.ndarray, k: int = 2) -> np.ndarray:
+    """Grid (ny, nx, 2) extended by k virtual corners on every side: each virtual corner comes from
+    the homography of the nearest 3 x 3 block of real corners (follows perspective foreshortening
+    and, over a few cells, the lens's compression; a polynomial extrapolation folds there)."""
+    ny, nx = grid.shape[:2]
+    J, I = np.mgrid[-k:ny + k, -k:nx + k]
+    bi = np.clip(I - 1, 0, max(nx - 3, 0))
+    bj = np.clip(J - 1, 0, max(ny - 3, 0))
+    blocks, inverse = np.unique(np.stack([bj.ravel(), bi.ravel()], -1), axis=0, return_inverse=True)
+    H = _block_homographies(grid, blocks)
+    x = np.stack([(I.ravel() - blocks[inverse, 1]), (J.ravel() - blocks[inverse, 0]), np.ones(I.size)], -1)
+    y = np.einsum("nij,nj->ni", H[inverse.ravel()], x)
+    ext = (y[:, :2] / y[:, 2:]).reshape(I.shape + (2,))
+    ext[k:k + ny, k:k + nx] = grid
+    return ext
+
+
+def _block_homographies(grid, blocks):
+    """Batched DLT: homographies (B, 3, 3) from block-local board coordinates (0..2) to the image."""
+    ny, nx = grid.shape[:2]
+    dj, di = np.mgrid[0:min(3, ny), 0:min(3, nx)]
+    src = np.stack([di.ravel(), dj.ravel()], -1).astype(float)                         # (m, 2)
+    dst = grid[blocks[:, 0, None] + dj.ravel(), blocks[:, 1, None] + di.ravel()]       # (B, m, 2)
+    mu = dst.mean(1, keepdims=True)
+    sc = np.sqrt(np.mean(np.sum((dst - mu) ** 2, -1), 1))[:, None, None] + 1e-12
+    d = (dst - mu) / sc
+    x, y = src[None, :, 0], src[None, :, 1]
+    one, zero = np.ones_like(d[..., 0]), np.zeros_like(d[..., 0])
+    xx, yy = x * one, y * one
+    r1 = np.stack([xx, yy, one, zero, zero, zero, -d[..., 0] * xx, -d[..., 0] * yy, -d[..., 0]], -1)
+    r2 = np.stack([zero, zero, zero, xx, yy, one, -d[..., 1] * xx, -d[..., 1] * yy, -d[..., 1]], -1)
+    A = np.concatenate([r1, r2], 1)                                                     # (B, 2m, 9)
+    h = np.linalg.svd(A)[2][:, -1].reshape(-1, 3, 3)
+    T = np.zeros_like(h)                                                                # undo the normalisation
+    T[:, 0, 0] = T[:, 1, 1] = sc[:, 0, 0]
+    T[:, :2, 2] = mu[:, 0]
+    T[:, 2, 2] = 1.0
+    return T @ h
+
+
+def square_levels(img: np.ndarray, ext: np.ndarray) -> np.ndarray:
+    """Mean intensity near the centre of every square of an extended grid: (rows-1, cols-1)."""
+    c = 0.25 * (ext[:-1, :-1] + ext[:-1, 1:] + ext[1:, :-1] + ext[1:, 1:])
+    # sample a small cross around each centre, a quarter of the way to the corners
+    pts = [c] + [c + 0.25 * (ext[a:a + ext.shape[0] - 1, b:b + ext.shape[1] - 1] - c)
+                 for a in (0, 1) for b in (0, 1)]
+    pts = np.stack(pts, 0)
+    vals = ndimage.map_coordinates(img, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1, mode="nearest")
+    return vals.reshape(pts.shape[:-1]).mean(0)
+
+
+def orient_grid(img: np.ndarray, grid: np.ndarray, board: Board):
+    """Give a found (ny, nx, 2) grid the board's ids. Returns (grid, note); ImageError if it cannot."""
+    hand = grid_handedness(grid)
+    if not (np.all(hand == hand.flat[0]) and hand.flat[0] != 0):
+        raise ImageError("grid folds over itself (cells of both handedness): ambiguous detection")
+    if hand.flat[0] != HANDEDNESS:
+        grid = grid[:, ::-1]                      # mirror i: now the frame has the board's handedness
+    agree, contrast = parity_vote(img, grid)
+    if contrast < MIN_COLOUR_CONTRAST:
+        raise ImageError(f"cannot tell the squares' colours apart (local contrast {contrast:.2f} of range)")
+    if 1 - PARITY_AGREEMENT < agree < PARITY_AGREEMENT:
+        raise ImageError(f"square colours do not alternate cleanly ({agree:.0%} of squares as expected): "
+                         "ambiguous detection")
+    note = "parity"
+    if board.half_turn_symmetric:
+        if agree < 0.5:
+            raise ImageError("the squares at the grid's corners are white: not this board (its corner squares are black)")
+        note = "half-turn symmetric board: ids by image convention"
+        if _prefer_half_turn(grid):
+            grid = grid[::-1, ::-1]
+    elif agree < 0.5:
+        grid = grid[::-1, ::-1]                   # the half-turn swaps the parity of every square
+    _check_border(img, grid)
+    return np.ascontiguousarray(grid), note
+
+
+def parity_vote(img, grid):
+    """Fraction of the squares between detected corners whose colour fits the board's parity (square
+    (a, b) black iff a + b even), judged against its neighbours so that shading does not matter;
+    and their median local contrast as a fraction of the image's range."""
+    levels = square_levels(img, grid)                 # (ny-1, nx-1): square (a, b) = (i+1, j+1) at [j, i]
+    b, a = np.mgrid[1:levels.shape[0] + 1, 1:levels.shape[1] + 1]
+    expect_dark = (a + b) % 2 == 0
+    d = levels - _neighbour_mean(levels)
+    rng = float(np.percentile(img, 99.5) - np.percentile(img, 0.5)) or 1e-6
+    return float(np.mean((d < 0) == expect_dark)), float(np.median(np.abs(d)) / rng)
+
+
+def _neighbour_mean(a):
+    """Mean of each cell's existing 4-neighbours (edges have fewer)."""
+    k = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], float)
+    s = ndimage.convolve(a, k, mode="constant", cval=0.0)
+    n = ndimage.convolve(np.ones_like(a), k, mode="constant", cval=0.0)
+    return s / np.maximum(n, 1)
+
+
+def _prefer_half_turn(grid) -> bool:
+    """Image convention for symmetric boards: corner 0 is the end of the diagonal nearer the top-left."""
+    a, b = grid[0, 0], grid[-1, -1]
+    return (b[0] + b[1]) < (a[0] + a[1])
+
+
+def x_junction_score(img, pts, radius):
+    """Point symmetry of the intensity on a circle around each point: a chessboard corner (an X
+    junction) looks the same after a half-turn (score near 1); an edge or an L corner of the border
+    does not (score near -1 or 0). Also the ring's contrast (max - min)."""
+    th = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    r = np.asarray(radius, float)[:, None]
+    x = pts[:, 0, None] + r * np.cos(th)
+    y = pts[:, 1, None] + r * np.sin(th)
+    v = ndimage.map_coordinates(img, [y.ravel(), x.ravel()], order=1, mode="nearest").reshape(x.shape)
+    v = v - v.mean(1, keepdims=True)
+    w = np.roll(v, 16, axis=1)
+    corr = (v * w).sum(1) / np.maximum(np.sqrt((v * v).sum(1) * (w * w).sum(1)), 1e-12)
+    return corr, v.max(1) - v.min(1)
+
+
+def _check_border(img, grid):
+    """No chessboard corners just outside the grid: on each side the virtual corners one step out,
+    refined, must not be X junctions (they lie on the white border); if most of a side's are, the
+    board has more corners than given and the ids would be wrong."""
+    ext = extend_grid(grid, 1)
+    ny, nx = grid.shape[:2]
+    sides = {"i < 0": ext[1:-1, 0], "i > nx": ext[1:-1, -1], "j < 0": ext[0, 1:-1], "j > ny": ext[-1, 1:-1]}
+    edge = {"i < 0": grid[:, 0], "i > nx": grid[:, -1], "j < 0": grid[0], "j > ny": grid[-1]}
+    levels = square_levels(img, grid)
+    contrast = float(np.percentile(levels, 90) - np.percentile(levels, 10))
+    for side, pts in sides.items():
+        step = np.linalg.norm(pts - edge[side], axis=-1)
+        inside = (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < img.shape[1] - 1) & (pts[:, 1] < img.shape[0] - 1)
+        if inside.sum() < 2:
+            continue
+        p, st = pts[inside], step[inside]
+        q, _, _ = refine_corners(img, p, window_sizes(st))
+        corr, amp = x_junction_score(img, q, np.maximum(0.25 * st, 2.0))
+        real = (corr > 0.5) & (amp > 0.5 * contrast)
+        if real.sum() > 0.5 * len(pts):
+            raise ImageError(f"the chessboard continues past the detected grid ({int(real.sum())} corners "
+                             f"beyond side {side}): the board has more corners than given")
+
+
+# --- subpixel refinement -----------------------------------------------------------------------
+
+def neighbour_spacing(grid: np.ndarray) -> np.ndarray:
+    """(ny, nx) distance from each corner to its nearest 4-neighbour in the grid (NaN-aware)."""
+    d = np.full(grid.shape[:2], np.inf)
+    for axis in (0, 1):
+        step = np.linalg.norm(np.diff(grid, axis=axis), axis=-1)
+        step = np.where(np.isfinite(step), step, np.inf)
+        lo = [slice(None)] * 2
+        hi = [slice(None)] * 2
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        d[tuple(lo)] = np.minimum(d[tuple(lo)], step)
+        d[tuple(hi)] = np.minimum(d[tuple(hi)], step)
+    return d
+
+
+def window_sizes(spacing: np.ndarray) -> np.ndarray:
+    """cornerSubPix half-window per corner from its local spacing."""
+    w = np.floor(WIN_FRACTION * np.where(np.isfinite(spacing), spacing, 2 * WIN_MIN / WIN_FRACTION))
+    return np.clip(w, WIN_MIN, WIN_MAX).astype(int)
+
+
+def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray):
+    """cornerSubPix with one window per corner (grouped by size); returns (uv, sigma_px, moved_px)."""
+    out = uv.astype(np.float32).copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    h, w_img = img.shape
+    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= w_img - 1) & (uv[:, 1] <= h - 1)
+    out[~inside] = np.nan
+    for w in np.unique(half_win[inside]):
+        sel = np.nonzero((half_win == w) & inside)[0]
+        pts = out[sel].reshape(-1, 1, 2).copy()
+        cv2.cornerSubPix(img, pts, (int(w), int(w)), (-1, -1), crit)
+        out[sel] = pts.reshape(-1, 2)
+    out = out.astype(np.float64)
+    sigma = foerstner_sigma(img, out, half_win)
+    return out, sigma, np.linalg.norm(out - uv, axis=-1)
+
+
+def foerstner_sigma(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray) -> np.ndarray:
+    """Per-coordinate standard deviation of each corner from the gradient-orthogonality fit.
+
+    Each pixel p of the window gives a line constraint g^T q = g^T p; with A = sum(w g g^T) and
+    residuals e = g^T (p - q), cov(q) ~ s^2 A^-1 with s^2 = sum(w e^2) / (sum(w) - 2) in the
+    weighted sense; sigma = sqrt(trace(cov) / 2).
+    """
+    gy, gx = np.gradient(img.astype(np.float64))
+    W = int(half_win.max())
+    off = np.arange(-W, W + 1, dtype=np.float64)
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    px = uv[:, 0, None, None] + ox
+    py = uv[:, 1, None, None] + oy
+    inside = (np.abs(ox) <= half_win[:, None, None]) & (np.abs(oy) <= half_win[:, None, None])
+    wgt = np.exp(-(ox ** 2 + oy ** 2) / (2 * np.maximum(half_win, 1)[:, None, None] ** 2)) * inside
+    coords = [py.ravel(), px.ravel()]
+    gxs = ndimage.map_coordinates(gx, coords, order=1, mode="nearest").reshape(px.shape)
+    gys = ndimage.map_coordinates(gy, coords, order=1, mode="nearest").reshape(px.shape)
+    a11 = (wgt * gxs * gxs).sum((1, 2))
+    a12 = (wgt * gxs * gys).sum((1, 2))
+    a22 = (wgt * gys * gys).sum((1, 2))
+    e = gxs * ox + gys * oy                     # g^T (p - q) with q at the window centre
+    n_eff = (wgt * (gxs ** 2 + gys ** 2)).sum((1, 2)) ** 2 / np.maximum((wgt ** 2 * (gxs ** 2 + gys ** 2) ** 2).sum((1, 2)), 1e-30)
+    s2 = (wgt * e ** 2).sum((1, 2)) / np.maximum(wgt.sum((1, 2)), 1e-30) * wgt.sum((1, 2)) / np.maximum(n_eff - 2, 1.0)
+    det = a11 * a22 - a12 ** 2
+    tr_inv = (a11 + a22) / np.where(det > 0, det, np.nan)
+    return np.sqrt(s2 * tr_inv / 2)
+
+
+def check_rows(grid: np.ndarray) -> None:
+    """Reject a grid whose rows or columns jump: the second difference of neighbouring corners must
+    stay well below their spacing (a curved or foreshortened row bends smoothly)."""
+    for axis in (0, 1):
+        g = np.moveaxis(grid, axis, 0)
+        if len(g) < 3:
+            continue
+        second = np.linalg.norm(g[:-2] - 2 * g[1:-1] + g[2:], axis=-1)
+        step = 0.5 * (np.linalg.norm(g[1:-1] - g[:-2], axis=-1) + np.linalg.norm(g[2:] - g[1:-1], axis=-1))
+        worst = float(np.max(second / np.maximum(step, 1e-9)))
+        if worst > MAX_BEND:
+            raise ImageError(f"grid rows jump (second difference {worst:.2f} of the spacing): ambiguous detection")
+
+
+# --- one image -----------------------------------------------------------------------------------
+
+@dataclass
+class ImageResult:
+    """Corners of one image in id order: uv (n, 2) and sigma (n,), NaN where not detected."""
+    uv: np.ndarray
+    sigma: np.ndarray
+    detector: str = ""
+    reason: str = ""
+    note: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return not self.reason
+
+    @property
+    def n_corners(self) -> int:
+        return int(np.isfinite(self.uv[:, 0]).sum())
+
+
+def _empty(board, reason, detector=""):
+    return ImageResult(np.full((board.n, 2), np.nan), np.full(board.n, np.nan), detector, reason)
+
+
+def detect_blind(img: np.ndarray, board: Board) -> ImageResult:
+    """Find, orient, check and refine the whole board with no prior knowledge."""
+    grid, name = find_grid(to_uint8(img), board)
+    if grid is None:
+        return _empty(board, f"no board of {board.nx} x {board.ny} inner corners found (tried {name})")
+    try:
+        grid, note = orient_grid(img, grid, board)
+        check_rows(grid)
+    except ImageError as exc:
+        return _empty(board, str(exc), name)
+    uv, sigma = refine_grid(img, grid)
+    try:                                   # the refined grid must still be a clean board
+        refined = uv.reshape(grid.shape)
+        if not np.all(grid_handedness(refined) == HANDEDNESS):
+            raise ImageError("subpixel refinement folded the grid: ambiguous detection")
+        check_rows(refined)
+    except ImageError as exc:
+        return _empty(board, str(exc), name)
+    return ImageResult(uv, sigma, f"{name}+subpix", "", "" if note == "parity" else note)
+
+
+def refine_grid(img: np.ndarray, grid: np.ndarray):
+    """Refine a (ny, nx, 2) grid (NaN where absent) with windows from its local spacing."""
+    uv = grid.reshape(-1, 2)
+    have = np.isfinite(uv).all(axis=1)
+    out = np.full_like(uv, np.nan, dtype=np.float64)
+    sigma = np.full(len(uv), np.nan)
+    if have.any():
+        win = window_sizes(neighbour_spacing(grid).ravel())[have]
+        out[have], sigma[have], _ = refine_corners(img, uv[have], win)
+    return out, sigma
+
+
+def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: np.ndarray) -> ImageResult:
+    """Refine given start positions; windows from the spacing of the seed grid (NaN: not visible)."""
+    grid = np.asarray(seed_uv, float).reshape(board.ny, board.nx, 2)
+    spacing = neighbour_spacing(grid).ravel()
+    start = np.asarray(start_uv, float)
+    have = np.isfinite(start).all(axis=1) & np.isfinite(spacing)
+    if not have.any():
+        return _empty(board, "no visible corner to refine", "seeded")
+    uv = np.full((board.n, 2), np.nan)
+    sigma = np.full(board.n, np.nan)
+    uv[have], sigma[have], _ = refine_corners(img, start[have], window_sizes(spacing)[have])
+    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= img.shape[1] - 1) & (uv[:, 1] <= img.shape[0] - 1)
+    uv[~inside], sigma[~inside] = np.nan, np.nan
+    return ImageResult(uv, sigma, "seeded+subpix")
+
+
+# --- many images ---------------------------------------------------------------------------------
+
+def _tables(board: Board, results, paths):
+    """Corners table (SPEC 6, with detector and sigma_px) and the per-image report."""
+    X = board.points()
+    frames, rows = [], []
+    for pose, (res, path) in enumerate(zip(results, paths)):
+        rows.append(dict(pose=pose, path=str(path), ok=res.ok, n_corners=res.n_corners if res.ok else 0,
+                         detector=res.detector, reason=res.reason or res.note))
+        if not res.ok:
+            continue
+        k = np.nonzero(np.isfinite(res.uv[:, 0]))[0]
+        frames.append(pd.DataFrame({"pose": pose, "corner": k, "X": X[k, 0], "Y": X[k, 1], "Z": X[k, 2],
+                                    "u": res.uv[k, 0], "v": res.uv[k, 1], "detector": res.detector,
+                                    "sigma_px": res.sigma[k]}))
+    cols = CORNER_COLUMNS + ["detector", "sigma_px"]
+    corners = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=cols)
+    return corners[cols], pd.DataFrame(rows, columns=REPORT_COLUMNS)
+
+
+def _progress(i, n, path, res, quiet):
+    if not quiet:
+        state = f"{res.n_corners} corners" if res.ok else res.reason
+        print(f"detect [{i + 1}/{n}] {Path(path).name}: {state}", file=sys.stderr, flush=True)
+
+
+def _run_images(paths, board, per_image, quiet):
+    results = []
+    for i, path in enumerate(paths):
+        try:
+            res = per_image(i, read_image(path))
+        except ImageError as exc:
+            res = _empty(board, str(exc))
+        results.append(res)
+        _progress(i, len(paths), path, res, quiet)
+    return _tables(board, results, paths)
+
+
+def detect_images(paths, inner, square_mm, mode="blind", quiet=True):
+    """Blind detection on any images: (corners_df, report_df); pose = index of the image in paths."""
+    if mode != "blind":
+        raise DetectError(f"images without truth can only be detected blind, not {mode!r}")
+    board = Board(int(inner[0]), int(inner[1]), float(square_mm))
+    paths = [Path(p) for p in paths]
+    return _run_images(paths, board, lambda i, img: detect_blind(img, board), quiet)
+
+
+def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=True):
+    """Detect every image of a rendered data set (SPEC 5): (corners_df, report_df), pose ids of the set.
+
+    seeded: start from the truth plus an offset of seed_offset_px in a random direction (seeded,
+    deterministic), refine; corners that are not visible in the truth are not refined."""
+    if mode not in ("blind", "seeded"):
+        raise DetectError(f"mode must be blind or seeded, not {mode!r}")
+    ds = _load_dataset(directory)
+    board = _scene_board(ds.scene)
+    paths = list(ds.image_paths)
+    poses = _dataset_poses(ds, paths)
+    if mode == "blind":
+        per_image = lambda i, img: detect_blind(img, board)  # noqa: E731
+    else:
+        seeds = _seed_positions(ds.truth, board, poses, seed_offset_px, seed)
+        per_image = lambda i, img: detect_seeded(img, board, *seeds[i])  # noqa: E731
+    corners, report = _run_images(paths, board, per_image, quiet)
+    index = np.asarray(poses)
+    corners["pose"] = index[corners["pose"].to_numpy(dtype=int)]
+    report["pose"] = index[report["pose"].to_numpy(dtype=int)]
+    return corners, report
+
+
+def _load_dataset(directory):
+    from harness.dataset import load_dataset
+
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise DetectError(f"{directory}: no such folder")
+    return load_dataset(directory)
+
+
+def _scene_board(scene) -> Board:
+    b = scene.board if hasattr(scene, "board") else scene["board"]
+    squares = b.squares if hasattr(b, "squares") else b["squares"]
+    square_mm = b.square_mm if hasattr(b, "square_mm") else b["square_mm"]
+    return Board.from_squares(squares, square_mm)
+
+
+def _dataset_poses(ds, paths):
+    """The pose id of each image (from its name pose_NNN, else its position)."""
+    out = []
+    for i, p in enumerate(paths):
+        stem = Path(p).stem
+        out.append(int(stem.split("_")[-1]) if stem.startswith("pose_") and stem.split("_")[-1].isdigit() else i)
+    return out
+
+
+def _seed_positions(truth, board, poses, offset_px, seed):
+    """Per image: (truth uv grid with NaN where not visible, truth + random offset)."""
+    rng = np.random.default_rng([int(seed), 0x5EED])
+    out = []
+    for pose in poses:
+        t = truth[truth["pose"] == pose]
+        uv = np.full((board.n, 2), np.nan)
+        vis = t["visible"].to_numpy().astype(bool) if "visible" in t else np.ones(len(t), bool)
+        k = t["corner"].to_numpy(dtype=int)[vis]
+        uv[k] = t[["u", "v"]].to_numpy(dtype=float)[vis]
+        phi = rng.uniform(0, 2 * np.pi, board.n)
+        start = uv + offset_px * np.stack([np.cos(phi), np.sin(phi)], -1)
+        out.append((uv, start))
+    return out
+
+
+# --- command line --------------------------------------------------------------------------------
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", metavar="DIR", help="a rendered data set (SPEC 5) or a folder of images")
+    p.add_argument("--mode", choices=("blind", "seeded"), default="blind",
+                   help="blind: no knowledge of the truth; seeded: refine truth + offset (data sets only)")
+    p.add_argument("--out", default="corners.csv", help="corners table to write (default corners.csv); "
+                   "the per-image report goes beside it as <name>_images.csv")
+    p.add_argument("--inner", nargs=2, type=int, metavar=("NX", "NY"),
+                   help="inner corners of the board (a folder of real images)")
+    p.add_argument("--square-mm", type=float, help="square size in mm (a folder of real images)")
+    p.add_argument("--seed-offset-px", type=float, default=0.5, help="seeded mode: start offset from the truth, px")
+    p.add_argument("--seed", type=int, default=0, help="seeded mode: seed of the random offset directions")
+    p.add_argument("--report-dir", help="data sets: write the per-zenith-bin detector report (CSV + PNG) here")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def run(args) -> int:
+    d = Path(args.dir)
+    if not d.is_dir():
+        raise DetectError(f"{d}: no such folder")
+    is_dataset = (d / "scene.toml").is_file() or (d / "truth.csv").is_file()
+    if is_dataset and args.inner is None:
+        corners, report = detect_dataset(d, args.mode, args.seed_offset_px, args.seed, quiet=args.quiet)
+    else:
+        if args.inner is None or args.square_mm is None:
+            raise DetectError(f"{d}: not a data set (no scene.toml); give --inner NX NY and --square-mm S for a folder of images")
+        paths = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not paths:
+            raise DetectError(f"{d}: no images ({', '.join(IMAGE_SUFFIXES)})")
+        corners, report = detect_images(paths, args.inner, args.square_mm, args.mode, quiet=args.quiet)
+    out = Path(args.out)
+    write_table(corners, out)
+    write_table(report, out.with_name(out.stem + "_images.csv"))
+    n_ok = int(report["ok"].sum())
+    if args.report_dir and is_dataset:
+        from harness.detect_report import write_zenith_report, zenith_report
+
+        write_zenith_report(zenith_report(corners, _load_dataset(d).truth), args.report_dir)
+    if n_ok == 0:
+        print(f"hhcal detect: no image had a board ({len(report)} images; reasons in "
+              f"{out.with_name(out.stem + '_images.csv')})", file=sys.stderr)
+        return 1
+    print(f"hhcal detect: board found in {n_ok} of {len(report)} images, {len(corners)} corners -> {out}",
+          file=sys.stderr)
+    return 0
