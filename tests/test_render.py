@@ -55,7 +55,7 @@ def small_dataset(tmp_path_factory):
 # --- sensor ----------------------------------------------------------------------------------
 
 LENSES = {"ame_strong": lambda: lm.resolve("pancam_strong@0.25"), "raytable": lambda: example_lens("raytable").scaled(0.5),
-          "kb": lambda: example_lens("kb").scaled(0.25), "pinhole": lambda: example_lens("pinhole").scaled(0.25)}
+          "ocam": lambda: example_lens("ocam").scaled(0.25), "kb": lambda: example_lens("kb").scaled(0.25), "pinhole": lambda: example_lens("pinhole").scaled(0.25)}
 
 
 @pytest.mark.parametrize("name", list(LENSES))
