@@ -103,56 +103,19 @@ class Board:
 # --- images ------------------------------------------------------------------------------------
 
 def read_image(path) -> np.ndarray:
-    """float32 grey image in [0, 1] (EXR, PNG, JPG, ...); ImageError with a reason if unusable."""
-    path = Path(path)
+    """float32 grey image in [0, 1] through harness.dataset.read_image; ImageError with a reason."""
+    from harness.dataset import read_image as dataset_read
+
     try:
-        from harness.dataset import read_image as dataset_read
-    except ImportError:
-        dataset_read = None
-    try:
-        if dataset_read is not None:
-            img = dataset_read(path)
-        else:
-            img = _read_image_local(path)
-    except ImageError:
-        raise
+        img = np.asarray(dataset_read(path), dtype=np.float32)
     except Exception as exc:  # any reader failure is that image's reason, never the run's end
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ImageError(f"unreadable image ({msg})") from None
-    img = np.asarray(img, dtype=np.float32)
+        raise ImageError(msg.replace(f"{path}: ", "")) from None
     if img.ndim != 2 or min(img.shape) < 16:
         raise ImageError(f"not a usable grey image (shape {img.shape})")
     if not np.isfinite(img).all():
         raise ImageError("image holds NaN or inf pixels")
     return img
-
-
-def _read_image_local(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise ImageError("no such file")
-    if path.suffix.lower() == ".exr":
-        import OpenEXR
-
-        with OpenEXR.File(str(path)) as f:
-            ch = f.channels()
-            if "Y" in ch:
-                img = np.asarray(ch["Y"].pixels, dtype=np.float32)
-            elif "RGB" in ch:
-                rgb = np.asarray(ch["RGB"].pixels, dtype=np.float32)
-                img = rgb @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-            else:
-                names = [k for k in ch if k in ("R", "G", "B")]
-                if not names:
-                    raise ImageError(f"EXR without Y or RGB channels ({', '.join(ch)})")
-                img = np.mean([np.asarray(ch[k].pixels, np.float32) for k in names], axis=0)
-        return np.clip(img, 0.0, None)
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ImageError("unreadable image (not a picture cv2 can decode)")
-    if raw.ndim == 3:
-        raw = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2GRAY)
-    scale = 65535.0 if raw.dtype == np.uint16 else 255.0 if raw.dtype == np.uint8 else 1.0
-    return raw.astype(np.float32) / scale
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:
@@ -374,6 +337,22 @@ def neighbour_spacing(grid: np.ndarray) -> np.ndarray:
     return d
 
 
+def local_scale(grid: np.ndarray) -> np.ndarray:
+    """(ny, nx) size of the free neighbourhood of each corner: the smaller of its nearest-neighbour
+    distance and the heights of its adjacent cells (a foreshortened cell is a thin parallelogram
+    whose far edges come much closer than its corners). NaN-aware."""
+    di = grid[:-1, 1:] - grid[:-1, :-1]
+    dj = grid[1:, :-1] - grid[:-1, :-1]
+    area = np.abs(di[..., 0] * dj[..., 1] - di[..., 1] * dj[..., 0])
+    h = area / np.maximum(np.maximum(np.linalg.norm(di, axis=-1), np.linalg.norm(dj, axis=-1)), 1e-9)
+    h = np.where(np.isfinite(h), h, np.inf)
+    cell = np.full(grid.shape[:2], np.inf)
+    for a, b in ((0, 0), (0, 1), (1, 0), (1, 1)):         # each corner touches up to 4 cells
+        sl = (slice(a, a + h.shape[0]), slice(b, b + h.shape[1]))
+        cell[sl] = np.minimum(cell[sl], h)
+    return np.minimum(neighbour_spacing(grid), cell)
+
+
 def window_sizes(spacing: np.ndarray) -> np.ndarray:
     """cornerSubPix half-window per corner from its local spacing."""
     w = np.floor(WIN_FRACTION * np.where(np.isfinite(spacing), spacing, 2 * WIN_MIN / WIN_FRACTION))
@@ -492,7 +471,7 @@ def refine_grid(img: np.ndarray, grid: np.ndarray):
     out = np.full_like(uv, np.nan, dtype=np.float64)
     sigma = np.full(len(uv), np.nan)
     if have.any():
-        win = window_sizes(neighbour_spacing(grid).ravel())[have]
+        win = window_sizes(local_scale(grid).ravel())[have]
         out[have], sigma[have], _ = refine_corners(img, uv[have], win)
     return out, sigma
 
@@ -500,7 +479,7 @@ def refine_grid(img: np.ndarray, grid: np.ndarray):
 def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: np.ndarray) -> ImageResult:
     """Refine given start positions; windows from the spacing of the seed grid (NaN: not visible)."""
     grid = np.asarray(seed_uv, float).reshape(board.ny, board.nx, 2)
-    spacing = neighbour_spacing(grid).ravel()
+    spacing = local_scale(grid).ravel()
     start = np.asarray(start_uv, float)
     have = np.isfinite(start).all(axis=1) & np.isfinite(spacing)
     if not have.any():
@@ -570,7 +549,7 @@ def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=Tr
     ds = _load_dataset(directory)
     board = _scene_board(ds.scene)
     paths = list(ds.image_paths)
-    poses = _dataset_poses(ds, paths)
+    poses = [int(k) for k in ds.poses["pose"]]
     if mode == "blind":
         per_image = lambda i, img: detect_blind(img, board)  # noqa: E731
     else:
@@ -597,15 +576,6 @@ def _scene_board(scene) -> Board:
     squares = b.squares if hasattr(b, "squares") else b["squares"]
     square_mm = b.square_mm if hasattr(b, "square_mm") else b["square_mm"]
     return Board.from_squares(squares, square_mm)
-
-
-def _dataset_poses(ds, paths):
-    """The pose id of each image (from its name pose_NNN, else its position)."""
-    out = []
-    for i, p in enumerate(paths):
-        stem = Path(p).stem
-        out.append(int(stem.split("_")[-1]) if stem.startswith("pose_") and stem.split("_")[-1].isdigit() else i)
-    return out
 
 
 def _seed_positions(truth, board, poses, offset_px, seed):
