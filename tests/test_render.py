@@ -166,12 +166,16 @@ def refine_from_truth(img, truth_pose, board, rng, frac=0.3, max_win=10):
 
 
 def test_corner_geometry_matches_truth_in_every_zenith_bin(tmp_path, rng):
-    """Seeded cornerSubPix lands within 0.15 px of truth for >= 95% of corners per 20-deg bin.
+    """Seeded cornerSubPix lands within 0.15 px of truth for >= 95% of corners per 20-deg bin,
+    and the median error per bin stays below 0.1 px (a half-pixel or pupil-sign error gives
+    0.5-1 px).
 
-    1024 px at 64 spp (at this scale the hyper-hemispherical squares are only 4-8 px across
-    radially; at 16 spp anti-aliasing noise alone pushes the HH bins to 85-90%). Corners whose
-    window would reach past the image circle are left out: there the window sees the circle's
-    edge, not the corner.
+    1024 px at 64 spp: at 16 spp anti-aliasing noise alone pushes the hyper-hemispherical bins
+    to 80-90%. Corners whose window would reach past the image circle are left out: there the
+    window sees the circle's edge, not the corner. Measured on this scene with other seeds
+    (11, 13, 17, 19) the bins beyond 100 deg reach only 79-100%: the misses are the same at
+    256 spp, so they are cornerSubPix's bias on acute, curved HH corners (the image itself is
+    checked exactly by test_numpy_reference_agrees_pixel_by_pixel), not rendering noise.
     """
     sc = scene_variant(render__image_scale=0.5, render__spp=64)
     ds = load_dataset(hr.render_dataset(None, sc, tmp_path / "geo", progress=False))
@@ -188,9 +192,11 @@ def test_corner_geometry_matches_truth_in_every_zenith_bin(tmp_path, rng):
     r = r[r["keep"]]
     r["bin"] = (r["zen"] // 20 * 20).astype(int)
     frac = r.groupby("bin")["err"].apply(lambda e: np.mean(e < 0.15))
+    median = r.groupby("bin")["err"].median()
     count = r.groupby("bin").size()
     assert set(frac.index) >= {0, 20, 40, 60, 80, 100, 120}, f"bins covered: {sorted(frac.index)}"
     assert count.loc[[80, 100, 120]].min() >= 20, "too few hyper-hemispherical corners to judge"
+    assert (median < 0.1).all(), f"median error per bin: {median.round(3).to_dict()}"
     assert (frac >= 0.95).all(), f"fraction within 0.15 px per bin: {frac.round(3).to_dict()}"
 
 
