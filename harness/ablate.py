@@ -160,29 +160,51 @@ FACTORS = {
 }
 # study keys that are constants only (not factors)
 FIXED_KEYS = {"name", "description", "scene", "seeds", "models", "compare_seeded", "scene_overrides", "calib",
-              "factors"}
+              "factors", "parts"}
 
 
 # --- the sweep -------------------------------------------------------------------------------------
 
 @dataclasses.dataclass
+class Part:
+    """One crossed design: its name, constant factors and factor levels (crossed, in file order)."""
+
+    name: str
+    constants: dict
+    factors: dict
+
+    @property
+    def n_combinations(self) -> int:
+        return math.prod(len(v) for v in self.factors.values())
+
+
+@dataclasses.dataclass
 class Sweep:
-    """A parsed sweep: base settings, constant factors and crossed factor levels."""
+    """A parsed sweep: base settings, shared constants and one or more crossed parts."""
 
     path: str
     name: str
     description: str
+    folder: str                    # the sweep file's folder: lens and scene files are relative to it
     scene: object                  # scene file path (absolute) or dict
     seeds: list
     base: dict                     # other study keys (models, compare_seeded)
     scene_overrides: dict
     calib: dict
-    constants: dict                # factor -> level (given at the top level)
-    factors: dict                  # factor -> list of levels (crossed, in file order)
+    constants: dict                # factor -> level (given at the top level, shared by every part)
+    parts: list                    # [Part]; a plain [factors] table is one part named "main"
 
     @property
     def n_combinations(self) -> int:
-        return math.prod(len(v) for v in self.factors.values())
+        return sum(p.n_combinations for p in self.parts)
+
+    @property
+    def factors(self) -> dict:
+        """The factors of a single-part sweep."""
+        return self.parts[0].factors if len(self.parts) == 1 else {}
+
+
+PART_KEYS = {"name", "description", "factors"}
 
 
 def _resolve_file(value: str, folder: Path) -> str:
@@ -209,9 +231,58 @@ def parse_sweep(text: str, path="sweep", folder: Path | None = None) -> Sweep:
         raise SweepError(f"{path}: {exc}") from None
 
 
+def _factor_table(table, where: str, constants: dict) -> dict:
+    if not isinstance(table, dict):
+        raise SweepError(f"{where} must be a table of lists")
+    factors = {}
+    for key, levels in table.items():
+        if key not in FACTORS:
+            raise SweepError(f"unknown factor {key!r} (known: {', '.join(FACTORS)})")
+        if key in constants:
+            raise SweepError(f"{key!r} is given both as a constant and as a factor")
+        if not (isinstance(levels, list) and levels):
+            raise SweepError(f"{where}.{key}: {levels!r} is not a non-empty list of levels")
+        canon = [FACTORS[key](f"{where}.{key}", v) for v in levels]
+        keys = [json.dumps(c, sort_keys=True) for c in canon]
+        if len(set(keys)) != len(keys):
+            raise SweepError(f"{where}.{key}: {levels!r} has duplicate levels")
+        factors[key] = canon
+    return factors
+
+
+def _constants(d: dict) -> dict:
+    return {k: FACTORS[k](k, d[k]) for k in FACTORS if k in d}
+
+
+def _parts(d: dict, shared: dict) -> list:
+    if "parts" in d and "factors" in d:
+        raise SweepError("give either [factors] or [[parts]], not both")
+    if "parts" not in d:
+        return [Part("main", {}, _factor_table(d.get("factors", {}), "factors", shared))]
+    if not (isinstance(d["parts"], list) and d["parts"] and all(isinstance(p, dict) for p in d["parts"])):
+        raise SweepError("[[parts]] must be a list of tables")
+    parts = []
+    for i, p in enumerate(d["parts"]):
+        unknown = sorted(set(p) - PART_KEYS - set(FACTORS))
+        if unknown:
+            raise SweepError(f"parts[{i}]: unknown key {unknown[0]!r} (allowed: name, description, factors, "
+                             "or a factor as a constant)")
+        name = p.get("name")
+        if not (isinstance(name, str) and name.strip()):
+            raise SweepError(f"parts[{i}] needs a name")
+        if name in [q.name for q in parts]:
+            raise SweepError(f"parts: two parts are named {name!r}")
+        own = _constants(p)
+        both = sorted(set(own) & set(shared))
+        if both:
+            raise SweepError(f"parts[{i}] ({name}): {both[0]!r} is already a constant of the whole sweep")
+        parts.append(Part(name, own, _factor_table(p.get("factors", {}), f"parts[{i}].factors", {**shared, **own})))
+    return parts
+
+
 def _build_sweep(d: dict, path: str, folder: Path) -> Sweep:
-    for key in ("lens", "scene", "seeds"):
-        if key not in d and not (key == "lens" and "lens" in d.get("factors", {})):
+    for key in ("scene", "seeds"):
+        if key not in d:
             raise SweepError(f"missing key {key!r}")
     seeds = d["seeds"]
     if not (isinstance(seeds, list) and seeds):
@@ -219,23 +290,8 @@ def _build_sweep(d: dict, path: str, folder: Path) -> Sweep:
     seeds = [_num("seeds", s, lo=0, integer=True) for s in seeds]
     if len(set(seeds)) != len(seeds):
         raise SweepError(f"seeds: {seeds} has duplicates")
-    factors_in = d.get("factors", {})
-    if not isinstance(factors_in, dict):
-        raise SweepError("[factors] must be a table of lists")
-    factors = {}
-    for key, levels in factors_in.items():
-        if key not in FACTORS:
-            raise SweepError(f"unknown factor {key!r} (known: {', '.join(FACTORS)})")
-        if key in d:
-            raise SweepError(f"{key!r} is given both as a constant and as a factor")
-        if not (isinstance(levels, list) and levels):
-            raise SweepError(f"factors.{key}: {levels!r} is not a non-empty list of levels")
-        canon = [FACTORS[key](f"factors.{key}", v) for v in levels]
-        keys = [json.dumps(c, sort_keys=True) for c in canon]
-        if len(set(keys)) != len(keys):
-            raise SweepError(f"factors.{key}: {levels!r} has duplicate levels")
-        factors[key] = canon
-    constants = {k: FACTORS[k](k, d[k]) for k in FACTORS if k in d}
+    constants = _constants(d)
+    parts = _parts(d, constants)
     for key in ("scene_overrides", "calib"):
         if not isinstance(d.get(key, {}), dict):
             raise SweepError(f"[{key}] must be a table")
@@ -251,17 +307,13 @@ def _build_sweep(d: dict, path: str, folder: Path) -> Sweep:
     scene = d["scene"]
     if not isinstance(scene, str):
         raise SweepError(f"scene: {scene!r} is not a scene file name")
-    if "lens" in constants:
-        constants["lens"] = _resolve_file(constants["lens"], folder)
-    if "lens" in factors:
-        factors["lens"] = [_resolve_file(v, folder) for v in factors["lens"]]
     for text_key in ("name", "description"):
         if not isinstance(d.get(text_key, ""), str):
             raise SweepError(f"{text_key} must be a string")
     return Sweep(path=path, name=d.get("name", Path(path).stem), description=d.get("description", ""),
-                 scene=_resolve_file(scene, folder), seeds=seeds, base=base,
+                 folder=str(folder), scene=_resolve_file(scene, folder), seeds=seeds, base=base,
                  scene_overrides=dict(d.get("scene_overrides", {})), calib=copy.deepcopy(calib_opts),
-                 constants=constants, factors=factors)
+                 constants=constants, parts=parts)
 
 
 def load_sweep(path) -> Sweep:
@@ -282,7 +334,8 @@ class Cell:
     """One factor combination at one seed: its levels, the study config and its content id."""
 
     index: int
-    levels: dict                   # factor -> level as given (only the factors the sweep sets)
+    part: str                      # the part of the sweep it belongs to ("main" for a plain [factors])
+    levels: dict                   # factor -> level as given (only the factors the part crosses)
     seed: int
     study: dict                    # StudyConfig fields (scene as a complete dict)
     effective: dict                # every factor's effective value, for the results table
@@ -290,7 +343,7 @@ class Cell:
 
     def label(self) -> str:
         parts = [f"{k}={_fmt_level(v)}" for k, v in self.levels.items()]
-        return " ".join(parts + [f"seed={self.seed}"])
+        return " ".join(([] if self.part == "main" else [f"[{self.part}]"]) + parts + [f"seed={self.seed}"])
 
 
 def _fmt_level(v) -> str:
@@ -389,7 +442,7 @@ def _effective(levels: dict, study: dict, scene: dict) -> dict:
         "ame_variant": levels.get("ame_variant", "both"), "rho_s": levels.get("rho_s", "optimised"),
         "noise_px": study["noise_px"], "corners": study["corners"], "spp": scene["render"]["spp"],
         "n_poses": p["count"], "distance_mm": levels.get("distance_mm", ranges), "pose_mode": p["mode"],
-        "lens": study["lens"] or scene.get("lens") or "pancam_like", "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
+        "lens": levels.get("lens") or scene.get("lens") or "pancam_like", "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
     }
     eff["distance_ranges_mm"] = ranges
     eff["distance_spread"] = max(r[1] for r in ranges) / min(r[0] for r in ranges)
@@ -412,11 +465,11 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def cell_id(study: dict) -> str:
+def cell_id(study: dict, observed=None) -> str:
     """Content hash of a cell: the truth lens's parameters (as observed), the normalised scene and
-    every study key."""
+    every study key. `observed`: observed_truth(study), when the caller has it already."""
     key = dict(study)
-    key["lens"] = lm.to_dict(observed_truth(study))
+    key["lens"] = lm.to_dict(observed if observed is not None else observed_truth(study))
     return hashlib.sha256(_canonical({"cell_version": CELL_VERSION, "study": key}).encode()).hexdigest()[:16]
 
 
@@ -436,14 +489,15 @@ def _study_kwargs(study: dict) -> dict:
     return kw
 
 
-def make_study(sweep: Sweep, levels: dict, seed: int, base_scene: dict) -> dict:
-    """The StudyConfig fields (as a plain dict) of one cell; validated here, before any work."""
+def make_study(sweep: Sweep, allv: dict, seed: int, base_scene: dict) -> dict:
+    """(StudyConfig fields as a plain dict, the observed truth lens) of one cell; validated here,
+    before any work."""
     from harness.pipeline import ConfigError, StudyConfig, scene_dict, truth_lens
     from harness.scene import Scene, SceneError
 
-    allv = {**sweep.constants, **levels}
     defaults = StudyConfig()
-    cfg = StudyConfig(lens=allv.get("lens", defaults.lens), scene=base_scene,  # None: the scene's lens
+    lens = _resolve_file(allv["lens"], Path(sweep.folder)) if "lens" in allv else defaults.lens
+    cfg = StudyConfig(lens=lens, scene=base_scene,  # lens None: the scene's lens
                       models=tuple(sweep.base.get("models", defaults.models)),
                       central_order=allv.get("central_order", defaults.central_order),
                       corners=allv.get("corners", defaults.corners),
@@ -466,28 +520,33 @@ def make_study(sweep: Sweep, levels: dict, seed: int, base_scene: dict) -> dict:
     cfg.calib = _calib_options(sweep, allv, observed)
     study = dataclasses.asdict(cfg)
     study["models"] = list(study["models"])
-    return study
+    return study, observed
 
 
 def expand(sweep: Sweep) -> list[Cell]:
-    """Every cell of the sweep in a fixed order: factors crossed in file order, seeds innermost."""
+    """Every cell of the sweep in a fixed order: parts in file order, factors crossed in file order,
+    seeds innermost. A cell two parts share appears in both (and runs once)."""
     base_scene = _load_base_scene(sweep)
-    names = list(sweep.factors)
     cells = []
-    for combo in itertools.product(*(sweep.factors[n] for n in names)):
-        levels = dict(zip(names, combo))
-        for seed in sweep.seeds:
-            try:
-                study = make_study(sweep, levels, seed, base_scene)
-            except SweepError as exc:
+    for part in sweep.parts:
+        names = list(part.factors)
+        ids = {}
+        for combo in itertools.product(*(part.factors[n] for n in names)):
+            levels = dict(zip(names, combo))
+            allv = {**sweep.constants, **part.constants, **levels}
+            for seed in sweep.seeds:
                 where = " ".join(f"{k}={_fmt_level(v)}" for k, v in levels.items())
-                raise SweepError(f"{sweep.path}: cell {where or '(base)'}: {exc}") from None
-            eff = _effective({**sweep.constants, **levels}, study, study["scene"])
-            cells.append(Cell(len(cells), levels, seed, study, eff, cell_id(study)))
-    ids = [c.id for c in cells]
-    if len(set(ids)) != len(ids):
-        dup = next(c for c in cells if ids.count(c.id) > 1)
-        raise SweepError(f"{sweep.path}: two cells run the same study ({dup.label()}): a factor has no effect here")
+                try:
+                    study, observed = make_study(sweep, allv, seed, base_scene)
+                except SweepError as exc:
+                    raise SweepError(f"{sweep.path}: cell {where or '(base)'}: {exc}") from None
+                c = Cell(len(cells), part.name, levels, seed, study, _effective(allv, study, study["scene"]),
+                         cell_id(study, observed))
+                if c.id in ids:
+                    raise SweepError(f"{sweep.path}: cells {ids[c.id]} and {c.label()} run the same study: "
+                                     "a factor has no effect here")
+                ids[c.id] = c.label()
+                cells.append(c)
     return cells
 
 
@@ -647,12 +706,13 @@ def run_sweep(sweep: Sweep | str | Path, out_dir, *, workers: int | None = None,
     out = Path(out_dir)
     cells = expand(sweep)
     cells_dir = out / "cells"
-    todo = [c for c in cells if not is_done(cells_dir / c.id)]
-    if max_cells is not None:
-        todo = todo[:max(0, int(max_cells))]
-    prog = Progress(len(cells), len(cells) - len([c for c in cells if not is_done(cells_dir / c.id)]), not quiet)
+    unique = list({c.id: c for c in reversed(cells)}.values())[::-1]      # first occurrence, sweep order
+    pending = [c for c in unique if not is_done(cells_dir / c.id)]
+    todo = pending if max_cells is None else pending[:max(0, int(max_cells))]
+    prog = Progress(len(unique), len(unique) - len(pending), not quiet)
     where = f"Dask scheduler {scheduler}" if scheduler is not None else f"{_workers(workers, len(todo))} local worker(s)"
-    prog.say(f"{len(cells)} cells ({sweep.n_combinations} combinations x {len(sweep.seeds)} seeds), "
+    shared = f" ({len(cells) - len(unique)} shared by two parts)" if len(cells) > len(unique) else ""
+    prog.say(f"{len(unique)} cells{shared} ({sweep.n_combinations} combinations x {len(sweep.seeds)} seeds), "
              f"{prog.done} already done, running {len(todo)} on {where}")
     write_plan(sweep, cells, out)
     tasks = []
@@ -676,14 +736,15 @@ def run_sweep(sweep: Sweep | str | Path, out_dir, *, workers: int | None = None,
             run_local(tasks, cell_fn, _workers(workers, len(tasks)), on_done)
     finally:                              # an interrupted sweep still leaves a table of what finished
         results = write_results(sweep, cells, out)
-    all_failed = [c.id for c in cells if (cells_dir / c.id / "error.txt").is_file() and not is_done(cells_dir / c.id)]
-    info = {"cells": len(cells), "done": int(len(results)), "failed": all_failed, "ran": prog.ran, "results": results,
+    all_failed = [c.id for c in unique if (cells_dir / c.id / "error.txt").is_file() and not is_done(cells_dir / c.id)]
+    done = sum(is_done(cells_dir / c.id) for c in unique)
+    info = {"cells": len(unique), "done": done, "failed": all_failed, "ran": prog.ran, "results": results,
             "seconds": time.perf_counter() - prog.t0}
     if report:
         from reports.ablation import write_ablation_report
 
         info["report"] = write_ablation_report(out, sweep_info(sweep, cells, all_failed), results)
-    prog.say(f"{len(results)}/{len(cells)} cells finished ({len(all_failed)} failed); results: {out / 'results.csv'}")
+    prog.say(f"{done}/{len(unique)} cells finished ({len(all_failed)} failed); results: {out / 'results.csv'}")
     return info
 
 
@@ -693,19 +754,22 @@ def _workers(workers, n_tasks) -> int:
 
 
 def cell_record(c: Cell) -> dict:
-    return {"cell_id": c.id, "cell_version": CELL_VERSION, "index": c.index, "seed": c.seed, "levels": c.levels,
+    return {"cell_id": c.id, "cell_version": CELL_VERSION, "part": c.part, "seed": c.seed, "levels": c.levels,
             "effective": c.effective, "study": c.study}
 
 
 def sweep_info(sweep: Sweep, cells: list, failed: list) -> dict:
     return {"name": sweep.name, "description": sweep.description, "path": sweep.path, "seeds": sweep.seeds,
-            "factors": sweep.factors, "constants": sweep.constants, "n_cells": len(cells), "failed": failed,
+            "constants": sweep.constants, "n_cells": len({c.id for c in cells}), "failed": failed,
+            "parts": [{"name": p.name, "constants": p.constants, "factors": p.factors,
+                       "n_cells": sum(c.part == p.name for c in cells)} for p in sweep.parts],
             "models": list(cells[0].study["models"]) if cells else []}
 
 
 def write_plan(sweep: Sweep, cells: list, out: Path) -> None:
     """DIR/plan.csv: every cell of the sweep with its id and levels (what the sweep will run)."""
-    rows = [{"cell_id": c.id, "seed": c.seed, **{k: _fmt_level(v) for k, v in c.levels.items()}} for c in cells]
+    rows = [{"part": c.part, "cell_id": c.id, "seed": c.seed, **{k: _fmt_level(v) for k, v in c.levels.items()}}
+            for c in cells]
     out.mkdir(parents=True, exist_ok=True)
     lm.atomic_write_text(out / "plan.csv", pd.DataFrame(rows).to_csv(index=False))
 
@@ -768,7 +832,7 @@ def corner_noise(row: dict) -> float:
 
 def factor_columns(c: Cell) -> dict:
     e = c.effective
-    row = {"cell_id": c.id, "seed": c.seed}
+    row = {"part": c.part, "cell_id": c.id, "seed": c.seed}
     for k in FACTORS:
         v = e[k]
         row[k] = _fmt_level(v) if k in ("distance_mm", "tilt_deg") else v
@@ -786,7 +850,7 @@ def read_summary(cell_dir: Path) -> dict | None:
 
 def write_results(sweep: Sweep, cells: list, out: Path) -> pd.DataFrame:
     """results.csv and timings.csv from every finished cell, in the sweep's order (atomic)."""
-    rows, times = [], []
+    rows, times, seen = [], [], set()
     for c in cells:
         s = read_summary(out / "cells" / c.id)
         if s is None:
@@ -794,9 +858,11 @@ def write_results(sweep: Sweep, cells: list, out: Path) -> pd.DataFrame:
         row = {**factor_columns(c), **summary_row(s)}
         row["corner_noise_px"] = corner_noise(row)
         rows.append(row)
-        times.append({"cell_id": c.id, **{k: v for k, v in (s.get("timings") or {}).items() if _scalar(v)}})
+        if c.id not in seen:
+            seen.add(c.id)
+            times.append({"cell_id": c.id, **{k: v for k, v in (s.get("timings") or {}).items() if _scalar(v)}})
     cols = list(dict.fromkeys(k for r in rows for k in r))
-    df = pd.DataFrame(rows, columns=cols or ["cell_id", "seed", *FACTORS])
+    df = pd.DataFrame(rows, columns=cols or ["part", "cell_id", "seed", *FACTORS])
     out.mkdir(parents=True, exist_ok=True)
     lm.atomic_write_text(out / "results.csv", df.to_csv(index=False))
     lm.atomic_write_text(out / "timings.csv", pd.DataFrame(times).to_csv(index=False))

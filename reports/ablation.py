@@ -223,7 +223,7 @@ def observability_plot(df: pd.DataFrame, agg: pd.DataFrame, path) -> str | None:
     return Path(path).name
 
 
-def figures(df: pd.DataFrame, agg: pd.DataFrame, out: Path, models) -> dict:
+def figures(df: pd.DataFrame, agg: pd.DataFrame, out: Path, models, prefix: str = "") -> dict:
     """{caption: file} for every figure the table supports."""
     labels = _labels(df, models)
     figs = {}
@@ -232,16 +232,16 @@ def figures(df: pd.DataFrame, agg: pd.DataFrame, out: Path, models) -> dict:
     for x in NUMERIC_X:
         if x not in varying(df):
             continue
-        f = metric_vs(df, agg, x, {f"rms_{m}": m for m in labels}, out / f"rms_vs_{x}.png",
+        f = metric_vs(df, agg, x, {f"rms_{m}": m for m in labels}, out / f"{prefix}rms_vs_{x}.png",
                       "residual RMS per coordinate [px]", f"Residual RMS against {x}",
                       hline=None if x == "noise_px" else hline)
         if f:
             figs[f"Residual RMS against {x}"] = f
-        f = metric_vs(df, agg, x, {f"angle_p95_deg_{m}": m for m in labels}, out / f"ray_error_vs_{x}.png",
+        f = metric_vs(df, agg, x, {f"angle_p95_deg_{m}": m for m in labels}, out / f"{prefix}ray_error_vs_{x}.png",
                       "ray angular error p95 [deg]", f"Ray error (p95 over the field) against {x}", logy=True)
         if f:
             figs[f"Ray error against {x}"] = f
-    f = observability_plot(df, agg, out / "observability.png")
+    f = observability_plot(df, agg, out / f"{prefix}observability.png")
     if f:
         figs["Pupil observability against the distance spread"] = f
     return figs
@@ -281,40 +281,39 @@ def _crossing_text(c: dict) -> str:
     return f"{where}: central residual stays below the noise {lvl} up to the largest shift ({c['rms_central_at_max_shift']:.3g} px)"
 
 
-def render_markdown(info: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: list, figs: dict) -> str:
-    labels = _labels(df, info.get("models", []))
-    L = [f"# Ablation: {info['name']}", ""]
-    if info.get("description"):
-        L += [info["description"], ""]
-    L += [f"Sweep file: `{info['path']}`. {len(df)} of {info['n_cells']} cells finished "
-          f"({len(info['failed'])} failed), seeds {info['seeds']}.", ""]
-    L += ["## Factors", ""]
-    for k, v in info["factors"].items():
+def part_section(part: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: list, figs: dict, models,
+                 h: str = "##") -> list[str]:
+    """The markdown of one part of the sweep (its factors, crossings, table, verdicts, figures)."""
+    labels = _labels(df, models)
+    L = [f"{h} Factors", ""]
+    for k, v in part["factors"].items():
         L.append(f"- {k}: {', '.join(_level(x) for x in v)}")
-    for k, v in info["constants"].items():
-        L.append(f"- {k} = {_level(v)} (constant)")
+    for k, v in part.get("constants", {}).items():
+        L.append(f"- {k} = {_level(v)} (constant of this part)")
     L.append("")
     if crossings:
-        L += ["## Where the central model stops being good enough", "",
+        L += [f"{h} Where the central model stops being good enough", "",
               "Shift scale (multiplier of the truth's b2, c2) at which the mean central residual RMS per "
-              "coordinate first exceeds the detector noise (linear interpolation between sweep levels):", ""]
+              "coordinate first exceeds the corner noise (linear interpolation between sweep levels):", ""]
         L += [f"- {_crossing_text(c)}" for c in crossings]
         mono = [c for c in crossings if not c["monotonic"]]
-        L += ["", f"The central residual grows monotonically with the shift in {len(crossings) - len(mono)} of "
+        L += ["", f"The central residual grows strictly with the shift in {len(crossings) - len(mono)} of "
               f"{len(crossings)} groups.", ""]
     cols = varying(df) + ["n_seeds"] + [f"rms_{m}" for m in labels] + ["improvement_percent"] + \
         [f"angle_p95_deg_{m}" for m in labels] + [f"reproj_10m_p95_px_{m}" for m in labels] + \
         ["pupil_std_r_o_edge_mm", "pupil_rejected"]
     if len(agg):
-        L += ["## Results (mean over seeds)", "",
+        L += [f"{h} Results (mean over seeds)", "",
               "RMS per coordinate, sqrt(mean(du^2 + dv^2) / 2) px; ray error after best-fit frame alignment; "
-              "every cell and seed in results.csv, means and stds in aggregate.csv.", ""]
+              "pupil_std_r_o_edge_mm: AME's 1-sigma radial pupil shift at the edge; pupil_rejected: fraction of "
+              "seeds where the no-pupil model is rejected at 1%. Every cell and seed in results.csv, means and "
+              "stds in aggregate.csv.", ""]
         L += md_table(agg.head(MAX_TABLE_ROWS), cols)
         if len(agg) > MAX_TABLE_ROWS:
             L.append(f"\n({len(agg) - MAX_TABLE_ROWS} more rows in aggregate.csv)")
         L.append("")
-    if "pupil_verdict" in df:
-        L += ["## Pupil verdicts", ""]
+    if "pupil_verdict" in df and df["pupil_verdict"].notna().any():
+        L += [f"{h} Pupil verdicts", ""]
         keys = varying(df)
         groups = df.groupby(keys, sort=False, dropna=False) if keys else [((), df)]
         for key, g in groups:
@@ -323,28 +322,51 @@ def render_markdown(info: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: 
             L.append(f"- {', '.join(f'{k}={v}' for k, v in zip(keys, key)) or 'all cells'}: {counts}")
         L.append("")
     if figs:
-        L += ["## Figures", ""]
+        L += [f"{h} Figures", ""]
         for cap, f in figs.items():
             L += [f"**{cap}**", "", f"![{cap}]({f})", ""]
-    if info["failed"]:
-        L += ["## Failed cells", "", "Each has DIR/cells/<id>/error.txt; they are retried on the next run.", ""]
-        L += [f"- {i}" for i in info["failed"]] + [""]
-    return "\n".join(L) + "\n"
+    return L
 
 
-def headline(crossings: list, df: pd.DataFrame, info: dict) -> list[str]:
-    out = [f"{len(df)}/{info['n_cells']} cells finished, {len(info['failed'])} failed"]
-    out += [_crossing_text(c) for c in crossings]
+def headline(crossings: list, n_done: int, info: dict) -> list[str]:
+    out = [f"{n_done}/{info['n_cells']} cells finished, {len(info['failed'])} failed"]
+    out += [(f"[{c['part']}] " if len(info["parts"]) > 1 else "") + _crossing_text(c) for c in crossings]
     return out
 
 
 def write_ablation_report(out_dir, info: dict, df: pd.DataFrame) -> dict:
-    """aggregate.csv, crossing.csv, the figures and report.md; returns the key numbers."""
+    """aggregate.csv, crossing.csv, the figures and report.md, per part; returns the key numbers."""
     out = Path(out_dir)
-    agg = aggregate(df)
-    lm.atomic_write_text(out / "aggregate.csv", agg.to_csv(index=False))
-    crossings = crossing_shifts(df)
+    multi = len(info["parts"]) > 1
+    L = [f"# Ablation: {info['name']}", ""]
+    if info.get("description"):
+        L += [info["description"], ""]
+    n_done = df["cell_id"].nunique() if len(df) else 0
+    L += [f"Sweep file: `{info['path']}`. {n_done} of {info['n_cells']} cells finished "
+          f"({len(info['failed'])} failed), seeds {info['seeds']}.", ""]
+    if info["constants"]:
+        L += ["Constants of the whole sweep: " + ", ".join(f"{k} = {_level(v)}" for k, v in info["constants"].items())
+              + ".", ""]
+    aggs, crossings, figs_all = [], [], []
+    for part in info["parts"]:
+        sub = df[df["part"] == part["name"]] if len(df) else df
+        agg = aggregate(sub)
+        cr = crossing_shifts(sub) if len(sub) else []
+        prefix = f"{part['name']}_" if multi else ""
+        figs = figures(sub, agg, out, info.get("models", []), prefix) if len(sub) else {}
+        if multi:
+            L += [f"## Part: {part['name']} ({len(sub)} of {part['n_cells']} cells)", ""]
+        L += part_section(part, sub, agg, cr, figs, info.get("models", []), "###" if multi else "##")
+        aggs.append(agg.assign(part=part["name"]) if len(agg) else agg)
+        crossings += [{"part": part["name"], **c} for c in cr]
+        figs_all += list(figs.values())
+    if info["failed"]:
+        L += ["## Failed cells", "", "Each has DIR/cells/<id>/error.txt; they are retried on the next run.", ""]
+        L += [f"- {i}" for i in info["failed"]] + [""]
+    agg_all = pd.concat([a for a in aggs if len(a)], ignore_index=True) if any(len(a) for a in aggs) else pd.DataFrame()
+    if len(agg_all):
+        agg_all = agg_all[["part"] + [c for c in agg_all.columns if c != "part"]]
+    lm.atomic_write_text(out / "aggregate.csv", agg_all.to_csv(index=False))
     lm.atomic_write_text(out / "crossing.csv", pd.DataFrame(crossings).to_csv(index=False))
-    figs = figures(df, agg, out, info.get("models", [])) if len(df) else {}
-    lm.atomic_write_text(out / "report.md", render_markdown(info, df, agg, crossings, figs))
-    return {"headline": headline(crossings, df, info), "crossings": crossings, "figures": list(figs.values())}
+    lm.atomic_write_text(out / "report.md", "\n".join(L) + "\n")
+    return {"headline": headline(crossings, n_done, info), "crossings": crossings, "figures": figs_all}

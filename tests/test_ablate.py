@@ -83,6 +83,11 @@ TOY = sweep_text("shift_scale = [0.0, 1.0, 2.0]\ncentral_order = [3, 4]")
     (sweep_text("n_poses = [8]", extra='[calib]\name = { colour = 1 }'), "unknown calibration option 'colour'"),
     (sweep_text("shift_scale = [1.0]").replace("seeds", "seedz"), "unknown key 'seedz'"),
     ("lens = 'x'\nscene = 'y'\nseeds = [1\n", "not valid TOML"),
+    (TOY + "[[parts]]\nname = 'a'\n", "either [factors] or [[parts]]"),
+    (sweep_text("").replace("[factors]", "[[parts]]\nfactors = { shift_scale = [1.0] }"), "needs a name"),
+    (sweep_text("").replace("[factors]", "[[parts]]\nname = 'a'\n[[parts]]\nname = 'a'"), "two parts are named"),
+    (sweep_text("").replace("[factors]", "[[parts]]\nname = 'a'\nnoise_px = 0.3"), "already a constant"),
+    (sweep_text("").replace("[factors]", "[[parts]]\nname = 'a'\nshift = 1"), "unknown key 'shift'"),
 ])
 def test_bad_sweeps_rejected_with_one_line(text, why):
     with pytest.raises(ablate.SweepError) as e:
@@ -98,6 +103,21 @@ def test_bad_sweep_on_the_command_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "shift_scale" in err and "not a finite number" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_parts_share_cells_and_run_them_once(tmp_path):
+    text = sweep_text("").replace("[factors]", "[[parts]]\nname = 'a'\n[parts.factors]\nshift_scale = [0.0, 1.0]\n"
+                                  "[[parts]]\nname = 'b'\nshift_scale = 1.0\n[parts.factors]\ncentral_order = [4, 5]")
+    sw = parse(text)
+    cells = ablate.expand(sw)
+    assert [c.part for c in cells] == ["a"] * 4 + ["b"] * 4
+    assert cells[2].id == cells[4].id and cells[3].id == cells[5].id      # shift 1, order 4 (the default) in both
+    info = ablate.run_sweep(sw, tmp_path, workers=1, cell_fn=toy_cell, quiet=True)
+    assert info["cells"] == 6 and info["ran"] == 6 and calls(tmp_path) == 6
+    df = pd.read_csv(tmp_path / "results.csv")
+    assert list(df["part"]) == ["a"] * 4 + ["b"] * 4 and len(pd.read_csv(tmp_path / "timings.csv")) == 6
+    report = (tmp_path / "report.md").read_text()
+    assert "## Part: a" in report and "## Part: b" in report and (tmp_path / "a_rms_vs_shift_scale.png").exists()
 
 
 def test_pose_factors_near_far_and_uniform():
@@ -254,3 +274,11 @@ def test_dask_path_runs_toy_cells_like_the_pool(tmp_path):
                                 quiet=True, report=False)
     assert part["ran"] == 4 and rest["ran"] == 8 and not rest["failed"]
     assert (tmp_path / "pool" / "results.csv").read_bytes() == (tmp_path / "dask" / "results.csv").read_bytes()
+
+
+@pytest.mark.parametrize("name", ["ablation_default.toml", "ablation_ci.toml"])
+def test_shipped_sweeps_expand(name, capsys):
+    sw = ablate.load_sweep(ROOT / "scenes" / name)
+    cells = ablate.expand(sw)
+    assert len(cells) == sw.n_combinations * len(sw.seeds)
+    assert all(c.study["corners"] == "truth" for c in cells)     # no rendering: fits the make target's budget
