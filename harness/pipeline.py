@@ -202,7 +202,8 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
     scene = load_scene(scene_dict(cfg))
-    lens = scene.lens_for_render(truth_lens(cfg, scene))   # the truth, scaled as the scene renders it
+    unscaled = truth_lens(cfg, scene)
+    lens = scene.lens_for_render(unscaled)         # the truth, scaled as the scene renders it
 
     t0 = time.perf_counter()
     detector = {}
@@ -216,8 +217,11 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False) -> dict:
         from harness.render import render_dataset
 
         _progress("render (cached when unchanged)", quiet)
-        ds_dir = render_dataset(lens, scene, out / "dataset", progress=not quiet)
-        truth = load_dataset(ds_dir).truth
+        ds_dir = render_dataset(unscaled, scene, out / "dataset", progress=not quiet)
+        ds = load_dataset(ds_dir)
+        truth = ds.truth
+        if ds.lens.image_size != lens.image_size:
+            raise ConfigError(f"{ds_dir}: rendered at {ds.lens.image_size}, expected {lens.image_size}")
         timings["render_s"] = time.perf_counter() - t0
         detected = {}
         modes = [cfg.corners] + (["seeded"] if cfg.compare_seeded and cfg.corners != "seeded" else [])
