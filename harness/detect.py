@@ -54,6 +54,7 @@ WIN_FRACTION = 0.4          # cornerSubPix half-window as a fraction of the near
 WIN_MIN, WIN_MAX = 2, 20    # half-window bounds, px
 MIN_COLOUR_CONTRAST = 0.05  # median |square - its neighbours| as a fraction of the image's range
 PARITY_AGREEMENT = 0.9      # fraction of squares whose colour must fit one orientation
+MIN_X_SCORE = 0.3           # x_junction_score a refined corner must reach
 MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 REPORT_COLUMNS = ["pose", "path", "ok", "n_corners", "detector", "reason"]   # reason: why not, or a note
@@ -454,14 +455,56 @@ def detect_blind(img: np.ndarray, board: Board) -> ImageResult:
     except ImageError as exc:
         return _empty(board, str(exc), name)
     uv, sigma = refine_grid(img, grid)
+    uv, sigma = _repair_edge_points(img, uv.reshape(grid.shape), sigma)
     try:                                   # the refined grid must still be a clean board
         refined = uv.reshape(grid.shape)
         if not np.all(grid_handedness(refined) == HANDEDNESS):
             raise ImageError("subpixel refinement folded the grid: ambiguous detection")
         check_rows(refined)
+        bad = np.nonzero(~_is_x_junction(img, refined).ravel())[0]
+        if len(bad):
+            raise ImageError(f"{len(bad)} refined corners are not chessboard corners (first: id {bad[0]}): "
+                             "partial or ambiguous detection")
     except ImageError as exc:
         return _empty(board, str(exc), name)
     return ImageResult(uv, sigma, f"{name}+subpix", "", "" if note == "parity" else note)
+
+
+def _is_x_junction(img, grid):
+    """(ny, nx) mask: the point is a chessboard corner (point-symmetric ring, see x_junction_score)."""
+    scale = local_scale(grid).ravel()
+    corr, _ = x_junction_score(img, grid.reshape(-1, 2), np.maximum(0.3 * scale, 1.5))
+    return (corr > MIN_X_SCORE).reshape(grid.shape[:2])
+
+
+def predict_from_neighbours(grid: np.ndarray) -> np.ndarray:
+    """Each corner predicted from its grid neighbours: the midpoint of its two neighbours along an
+    axis, or 2 p1 - p2 from the two beyond it at an edge; the mean over both axes."""
+    preds = []
+    for axis in (0, 1):
+        g = np.moveaxis(grid, axis, 0)
+        p = np.empty_like(g)
+        p[1:-1] = 0.5 * (g[:-2] + g[2:])
+        p[0] = 2 * g[1] - g[2]
+        p[-1] = 2 * g[-2] - g[-3]
+        preds.append(np.moveaxis(p, 0, axis))
+    return 0.5 * (preds[0] + preds[1])
+
+
+def _repair_edge_points(img, grid, sigma):
+    """cornerSubPix stays put on a straight edge when the finder's start was off the corner: such
+    points (not X junctions) are re-started from their neighbours' prediction and refined again."""
+    bad = ~_is_x_junction(img, grid)
+    if not bad.any():
+        return grid.reshape(-1, 2), sigma
+    start = predict_from_neighbours(grid).reshape(-1, 2)
+    win = window_sizes(local_scale(grid).ravel())
+    sel = bad.ravel()
+    new, sig, _ = refine_corners(img, start[sel], win[sel])
+    uv = grid.reshape(-1, 2).copy()
+    uv[sel], sigma = new, sigma.copy()
+    sigma[sel] = sig
+    return uv, sigma
 
 
 def refine_grid(img: np.ndarray, grid: np.ndarray):

@@ -1,0 +1,230 @@
+"""Corner detection (issue 4): real fisheye images, rendered HH boards against truth, bad input.
+
+The rendered check uses harness.render on a scene of this file (pancam_like at 1024 px, 16 spp,
+boards to 120 degrees). What holds today is asserted hard; the issue's full target (blind
+detection rate and RMS to 120 degrees) is not reached yet and is an xfail(strict) that states
+the measured numbers, so it turns red the day it passes and must be promoted.
+"""
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from harness import detect as D
+from harness.detect_report import matched, zenith_report
+
+REAL_SETS = {  # prefix: (inner corners counted from the images, images, required detections)
+    "Fisheye1_": ((8, 6), 15, 12),
+    "Fisheye2_": ((8, 6), 16, 12),
+    "Fisheye190deg": ((7, 6), 8, 6),
+}
+
+SCENE = {
+    "seed": 5, "name": "detect_check", "lens": "pancam_like",
+    "board": {"squares": [10, 7], "square_mm": 100.0},
+    "poses": {"mode": "uniform", "count": 8, "zenith_deg": [0.0, 120.0], "azimuth_deg": [0.0, 360.0],
+              "distance_mm": [700.0, 1400.0], "tilt_deg": [0.0, 40.0]},
+    "render": {"spp": 16, "sampler": "stratified", "variant": "llvm_ad_rgb", "image_scale": 0.5},
+}
+
+
+def _real_paths(shared, prefix):
+    d = shared / "data" / "ocamcalib"
+    paths = sorted(d.glob(f"{prefix}*.jpg"), key=lambda p: int(re.findall(r"(\d+)\.jpg$", p.name)[0]))
+    assert paths, f"no {prefix} images in {d}"
+    return paths
+
+
+@pytest.fixture(scope="module")
+def real(shared):
+    out = {}
+    for prefix, (inner, n, _) in REAL_SETS.items():
+        paths = _real_paths(shared, prefix)
+        assert len(paths) == n
+        out[prefix] = (paths,) + D.detect_images(paths, inner=inner, square_mm=30.0)
+    return out
+
+
+@pytest.mark.parametrize("prefix", list(REAL_SETS))
+def test_real_images_board_found(real, prefix):
+    (nx, ny), n, need = REAL_SETS[prefix]
+    _, corners, report = real[prefix]
+    assert report["ok"].sum() >= need, report[~report["ok"]][["path", "reason"]].to_string()
+    assert (report.loc[report["ok"], "n_corners"] == nx * ny).all()
+    assert set(corners["corner"]) == set(range(nx * ny))
+
+
+@pytest.mark.parametrize("prefix", list(REAL_SETS))
+def test_real_images_ids_follow_the_board_frame(real, prefix):
+    """Checked here independently of the detector's code: every cell has the board's handedness
+    (cross(dP/di, dP/dj) > 0: no mirrored ids), and the squares between detected corners follow the
+    board's colours, square (a, b) black iff a + b even: the square diagonally after corner 0 (1, 1)
+    and its diagonal neighbours are dark, darker than the squares beside them (>= 90 % of squares)."""
+    (nx, ny), _, _ = REAL_SETS[prefix]
+    paths, corners, report = real[prefix]
+    for pose, g in corners.groupby("pose"):
+        grid = g.sort_values("corner")[["u", "v"]].to_numpy().reshape(ny, nx, 2)
+        di, dj = grid[:-1, 1:] - grid[:-1, :-1], grid[1:, :-1] - grid[:-1, :-1]
+        assert np.all(di[..., 0] * dj[..., 1] - di[..., 1] * dj[..., 0] > 0), f"{paths[pose].name}: mirrored ids"
+        img = D.read_image(paths[pose])
+        centres = 0.25 * (grid[:-1, :-1] + grid[:-1, 1:] + grid[1:, :-1] + grid[1:, 1:])
+        val = np.array([[cv2.getRectSubPix(img, (3, 3), tuple(map(float, c))).mean() for c in row] for row in centres])
+        b, a = np.mgrid[1:ny, 1:nx]
+        dark = (a + b) % 2 == 0
+        right = np.zeros_like(dark)                  # compare each square with its right-hand neighbour
+        right[:, :-1] = np.where(dark[:, :-1], val[:, :-1] < val[:, 1:], val[:, :-1] > val[:, 1:])
+        down = np.where(dark[:-1], val[:-1] < val[1:], val[:-1] > val[1:])
+        agree = (right[:, :-1].sum() + down.sum()) / (right[:, :-1].size + down.size)
+        assert agree >= 0.9, f"{paths[pose].name}: square colours fit the ids for only {agree:.0%}"
+
+
+def test_asymmetric_real_board_ids_do_not_depend_on_image_rotation(real):
+    """A half-turn of the image must not swap ids: detect the 190-degree set rotated by 180 degrees
+    and map back; every corner id lands where it was."""
+    paths, corners, report = real["Fisheye190deg"]
+    pose = int(report[report["ok"]]["pose"].iloc[0])
+    img = D.read_image(paths[pose])
+    res = D.detect_blind(np.ascontiguousarray(img[::-1, ::-1]), D.Board(7, 6, 30.0))
+    assert res.ok, res.reason
+    h, w = img.shape
+    back = np.stack([w - 1 - res.uv[:, 0], h - 1 - res.uv[:, 1]], -1)
+    orig = corners[corners["pose"] == pose].sort_values("corner")[["u", "v"]].to_numpy()
+    assert np.max(np.linalg.norm(back - orig, axis=-1)) < 0.5
+
+
+def test_mirrored_image_keeps_handedness(real):
+    """A mirrored image is a different board frame: the detector must still hand out ids whose frame
+    has the board's handedness (it mirrors i), never a left-handed labelling."""
+    paths, _, _ = real["Fisheye190deg"]
+    img = np.ascontiguousarray(D.read_image(paths[0])[:, ::-1])
+    res = D.detect_blind(img, D.Board(7, 6, 30.0))
+    assert res.ok, res.reason
+    assert np.all(D.grid_handedness(res.uv.reshape(6, 7, 2)) == D.HANDEDNESS)
+
+
+def test_wrong_board_size_is_not_found_or_rejected(shared):
+    """A grid that does not match the given board never yields a full-size detection with junk ids:
+    9 x 6 inner corners asked of the 7 x 6 board of the 190-degree set."""
+    paths = _real_paths(shared, "Fisheye190deg")[:3]
+    corners, report = D.detect_images(paths, inner=(9, 6), square_mm=30.0)
+    assert not report["ok"].any() and len(corners) == 0
+    assert report["reason"].str.len().gt(0).all()
+
+
+# --- bad input ----------------------------------------------------------------------------------
+
+def test_bad_files_get_reasons_and_the_run_goes_on(tmp_path, shared):
+    good = _real_paths(shared, "Fisheye2_")[0]
+    shutil.copy(good, tmp_path / "a_good.jpg")
+    (tmp_path / "b_text.png").write_text("not an image")
+    cv2.imwrite(str(tmp_path / "c_blank.png"), np.full((240, 320), 128, np.uint8))
+    data = good.read_bytes()
+    (tmp_path / "d_truncated.jpg").write_bytes(data[: len(data) // 20])
+    _write_truncated_exr(tmp_path / "e_truncated.exr")
+    paths = sorted(tmp_path.iterdir())
+    corners, report = D.detect_images(paths, inner=(8, 6), square_mm=117.0)
+    r = report.set_index(report["path"].map(lambda p: p.rsplit("/", 1)[-1]))
+    assert r.loc["a_good.jpg", "ok"] and r.loc["a_good.jpg", "n_corners"] == 48
+    for name in ("b_text.png", "c_blank.png", "d_truncated.jpg", "e_truncated.exr"):
+        assert not r.loc[name, "ok"] and r.loc[name, "reason"], name
+    assert "no board" in r.loc["c_blank.png", "reason"]
+    assert set(corners["pose"]) == {int(r.loc["a_good.jpg", "pose"])}
+
+
+def _write_truncated_exr(path):
+    import OpenEXR
+
+    full = path.with_name("full.exr.tmp")
+    img = np.random.default_rng(0).uniform(0, 1, (64, 64)).astype(np.float32)
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"Y": img}) as f:
+        f.write(str(full))
+    data = full.read_bytes()
+    full.unlink()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_cli_exits_nonzero_when_no_image_has_a_board(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    cv2.imwrite(str(d / "blank.png"), np.full((120, 160), 90, np.uint8))
+    (d / "junk.jpg").write_bytes(b"\xff\xd8\xff garbage")
+    out = tmp_path / "c.csv"
+    p = subprocess.run([sys.executable, "-m", "harness.cli", "detect", str(d), "--inner", "9", "6",
+                        "--square-mm", "100", "--out", str(out), "--quiet"], capture_output=True, text=True)
+    assert p.returncode == 1 and "no image had a board" in p.stderr
+    rep = pd.read_csv(tmp_path / "c_images.csv")
+    assert len(rep) == 2 and not rep["ok"].any() and rep["reason"].notna().all()
+
+
+def test_cli_folder_without_board_size_is_a_one_line_error(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "harness.cli", "detect", str(tmp_path)], capture_output=True, text=True)
+    assert p.returncode == 2 and "--inner" in p.stderr and "Traceback" not in p.stderr
+
+
+# --- rendered hyper-hemispherical boards against truth ----------------------------------------------
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    pytest.importorskip("mitsuba")
+    from harness.dataset import load_dataset
+    from harness.render import render_dataset
+
+    out = render_dataset(None, _scene(), tmp_path_factory.mktemp("detect_ds"), progress=False)
+    ds = load_dataset(out)
+    blind, blind_rep = D.detect_dataset(out, mode="blind")
+    seeded, _ = D.detect_dataset(out, mode="seeded", seed_offset_px=0.5, seed=3)
+    return ds, blind, blind_rep, seeded
+
+
+def _scene():
+    from harness.scene import load_scene
+
+    return load_scene(SCENE)
+
+
+def test_blind_ids_match_truth(rendered):
+    """Every blind detection carries the truth's ids: each corner within 0.5 px of its own truth."""
+    ds, blind, rep, _ = rendered
+    m = matched(blind, ds.truth).dropna(subset=["du"])
+    assert len(m) > 0.6 * len(ds.truth)
+    err = np.hypot(m["du"], m["dv"])
+    assert err.max() < 0.5, m.loc[err.idxmax()].to_dict()
+
+
+def test_blind_near_axis_accuracy_and_rate(rendered):
+    """Up to 90 degrees: every visible corner found, RMS per coordinate <= 0.08 px per bin, and no
+    bin above 1.5x the near-axis bin."""
+    ds, blind, _, _ = rendered
+    zr = zenith_report(blind, ds.truth)
+    low = zr[zr["zenith_hi"] <= 90]
+    assert (low["rate"] == 1.0).all(), low.to_string()
+    assert (low["rms_coord"] <= 0.08).all(), low.to_string()
+    assert (low["rms_coord"] <= 1.5 * low["rms_coord"].iloc[0]).all(), low.to_string()
+
+
+def test_seeded_accuracy_to_120_degrees(rendered):
+    """Seeded from 0.5 px offsets, the refinement alone: all visible corners kept, RMS per coordinate
+    <= 0.09 px in every bin to 120 degrees (measured 0.04 near the axis, about 0.08 at 100-120)."""
+    ds, _, _, seeded = rendered
+    zr = zenith_report(seeded, ds.truth)
+    upto = zr[zr["zenith_hi"] <= 120]
+    assert (upto["rate"] == 1.0).all(), upto.to_string()
+    assert (upto["rms_coord"] <= 0.09).all(), upto.to_string()
+
+
+@pytest.mark.xfail(strict=True, reason="issue 4 target not reached: at 1024 px / 16 spp blind detection "
+                   "misses boards beyond ~90 deg (rate 0.67-0.86 per bin) and RMS reaches ~0.09 px at 100-110 deg")
+def test_issue_target_blind_to_120_degrees(rendered):
+    ds, blind, _, _ = rendered
+    zr = zenith_report(blind, ds.truth)
+    upto = zr[zr["zenith_hi"] <= 120]
+    assert upto["detected"].sum() >= 0.95 * upto["visible"].sum()
+    assert (upto["rms_coord"] <= 0.08).all()
+    assert (upto["rms_coord"] <= 1.5 * upto["rms_coord"].iloc[0]).all()
