@@ -72,10 +72,10 @@ def _check_not_one_place(df: pd.DataFrame, tol_px: float = 0.5):
     """All boards in one place give no information on the intrinsics."""
     piv = df.pivot_table(index="corner", columns="pose", values=["u", "v"])
     u, v = piv["u"].to_numpy(), piv["v"].to_numpy()
-    du = u - u[:, :1]
-    dv = v - v[:, :1]
-    d = np.sqrt(np.nanmean(du ** 2 + dv ** 2, axis=0))
-    if np.all(np.nan_to_num(d, nan=0.0) < tol_px):
+    d2 = (u - u[:, :1]) ** 2 + (v - v[:, :1]) ** 2
+    shared = np.isfinite(d2)
+    d = np.sqrt(np.where(shared, d2, 0.0).sum(axis=0) / np.maximum(shared.sum(axis=0), 1))
+    if np.all(d < tol_px):
         raise CalibError("degenerate set: every view shows the board in the same place (move the board between views)")
 
 

@@ -28,6 +28,7 @@ class CentralInit:
     rvecs: np.ndarray           # (K, 3)
     tvecs: np.ndarray           # (K, 3)
     error_rad: float            # RMS angle between model rays and board points
+    sign: np.ndarray            # chosen sign of (r31, r32) per view
 
 
 def _view_sums(view, rows, K):
@@ -100,13 +101,14 @@ def _choose_signs(view, Xb, x, y, rho, M, K, rho_scale):
     return best
 
 
-def linear_init(view, Xb, uv, center, order, K) -> CentralInit | None:
+def linear_init(view, Xb, uv, center, order, K, sign=None) -> CentralInit | None:
     """Scaramuzza's linear estimate for one centre guess; None when no consistent solution."""
     x, y = uv[:, 0] - center[0], uv[:, 1] - center[1]
     rho = np.hypot(x, y)
     rho_scale = float(np.max(rho)) or 1.0
     M = _partial_extrinsics(view, Xb, x, y, K)
-    sign = _choose_signs(view, Xb, x, y, rho, M, K, rho_scale)
+    if sign is None:
+        sign = _choose_signs(view, Xb, x, y, rho, M, K, rho_scale)
     r1, b1, r2, b2 = _poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale)
     npoly = order
     # normal equations with the per-view t3 eliminated (Schur complement): no dense 2n x (N + K) matrix
@@ -141,7 +143,7 @@ def linear_init(view, Xb, uv, center, order, K) -> CentralInit | None:
     P = np.einsum("nij,nj->ni", R[view], Xb) + tv[view]
     cosang = np.einsum("ni,ni->n", ray, P) / (np.linalg.norm(ray, axis=1) * np.linalg.norm(P, axis=1))
     err = float(np.sqrt(np.mean(np.arccos(np.clip(cosang, -1, 1)) ** 2)))
-    return CentralInit(np.asarray(center, float), poly, matrix_to_rodrigues(R), tv, err)
+    return CentralInit(np.asarray(center, float), poly, matrix_to_rodrigues(R), tv, err, sign)
 
 
 def search_center(view, Xb, uv, image_size, order, K, levels=4, grid=5, window=0.1) -> CentralInit | None:

@@ -145,6 +145,13 @@ def fit_ocam(obs, image_size, order, opts) -> Fit:
 
 # --- ame -------------------------------------------------------------------------------------
 
+def ame_model(size, n, p, rho_s, zen, check=False):
+    """AmeModel from the flat vector (cx, cy, c, d, e, a0..a_{n-1}, z_a, b2, c2, h3, h4[, rho_s])."""
+    rs = p[10 + n] if rho_s is None else rho_s
+    return AmeModel(size, p[0:2], p[2:5], p[5:5 + n], rs, (p[8 + n], p[9 + n]), p[5 + n], p[6 + n], p[7 + n],
+                    zen, check=check)
+
+
 class _AmeSearch:
     """Joint AME fits at given rho_s, warm-started from the nearest fit already made."""
 
@@ -162,8 +169,7 @@ class _AmeSearch:
     def make(self, rho_s, zen=None, check=False):
         n, size = self.n, self.size
         zen = self.work_zenith if zen is None else zen
-        return lambda p: AmeModel(size, p[0:2], p[2:5], p[5:5 + n], rho_s, (p[8 + n], p[9 + n]), p[5 + n],
-                                  p[6 + n], p[7 + n], zen, check=check)
+        return lambda p: ame_model(size, n, p, rho_s, zen, check)
 
     def free(self, pupil=None, hh=True):
         n = self.n
@@ -262,8 +268,7 @@ class _AmeSearch:
         n, size, zen = self.n, self.size, self.work_zenith
 
         def make(p):
-            return AmeModel(size, p[0:2], p[2:5], p[5:5 + n], p[P], (p[8 + n], p[9 + n]), p[5 + n], p[6 + n],
-                            p[7 + n], zen, check=False)
+            return ame_model(size, n, p, None, zen)
 
         def extra(p, pts):
             h = 1e-5 * max(p[P], 1.0)
@@ -355,11 +360,7 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
 
 def _ame_final(image_size, n, rho_s):
     """intr -> declared AmeModel; rho_s from the vector's last entry unless fixed."""
-    def final(p, zen):
-        rs = p[10 + n] if rho_s is None else rho_s
-        return AmeModel(image_size, p[0:2], p[2:5], p[5:5 + n], rs, (p[8 + n], p[9 + n]), p[5 + n], p[6 + n],
-                        p[7 + n], zen)
-    return final
+    return lambda p, zen: ame_model(image_size, n, p, rho_s, zen, check=True)
 
 
 # --- kb --------------------------------------------------------------------------------------
