@@ -27,6 +27,12 @@ X_truth = R X_result + t.
 
 Ray-to-ray distance: the distance from the true ray's origin (its entrance-pupil point)
 to the aligned recovered ray; for parallel rays it is the distance between the lines.
+
+Calibrated field. A fit knows nothing beyond the zenith its corners reach, and letting the
+extrapolated rim pull the alignment would spread its error over the whole field. When the
+fitted residuals are given, the alignment uses only pixels whose true zenith lies within the
+calibrated field (up to the 99th percentile of the fitted corners' true zenith), and the
+summary reports the statistics inside that field (*_field_*) beside the whole-circle ones.
 """
 from __future__ import annotations
 
@@ -45,6 +51,7 @@ DISTANCES_MM = (1000.0, 10000.0)
 DEFAULT_GRID = 128          # grid points along the longer sensor side
 DEFAULT_BIN_DEG = 5.0
 ALIGN_MODES = ("auto", "rotation", "rigid", "none")
+FIELD_QUANTILE = 0.99       # calibrated field: this quantile of the fitted corners' true zenith
 
 
 class CompareError(HhcalError):
@@ -206,17 +213,20 @@ class RayError:
     grid_v: np.ndarray
     angle_map: np.ndarray       # (nv, nu) degrees, NaN outside both image circles
     central_pair: bool
+    field_deg: float | None = None   # calibrated field (true zenith) the alignment was fitted in
 
     def summary(self) -> dict:
         px = self.pixels
         out = {"n_pixels": int(len(px)), "alignment": self.alignment.mode,
                "alignment_rotation_deg": self.alignment.angle_deg,
                "alignment_translation_mm": self.alignment.t.tolist(), "central_pair": self.central_pair}
+        out["field_deg"] = self.field_deg
         for m, unit in (("angle", "deg"), ("reproj_1m", "px"), ("reproj_10m", "px"), ("ray_dist", "mm")):
-            col = px[f"{m}_{unit}"]
-            out[f"{m}_p50_{unit}"] = float(col.quantile(0.5))
-            out[f"{m}_p95_{unit}"] = float(col.quantile(0.95))
-            out[f"{m}_max_{unit}"] = float(col.max())
+            for tag, rows in (("", px), ("field_", px[px["in_field"]])):
+                col = rows[f"{m}_{unit}"]
+                out[f"{m}_{tag}p50_{unit}"] = float(col.quantile(0.5))
+                out[f"{m}_{tag}p95_{unit}"] = float(col.quantile(0.95))
+                out[f"{m}_{tag}max_{unit}"] = float(col.max())
         for m in ("reproj_1m", "reproj_10m"):   # truth points the result cannot project (outside its circle)
             out[f"{m}_invalid"] = int(px[f"{m}_px"].isna().sum())
         return out
@@ -235,8 +245,11 @@ def pixel_grid(truth, result, n: int = DEFAULT_GRID):
 
 
 def ray_error(result, truth, grid: int = DEFAULT_GRID, align: str = "auto", bin_deg: float = DEFAULT_BIN_DEG,
-              distances=DISTANCES_MM) -> RayError:
-    """Ray angular error, 1 m / 10 m reprojection error and ray distance of result vs truth."""
+              distances=DISTANCES_MM, field_deg: float | None = None) -> RayError:
+    """Ray angular error, 1 m / 10 m reprojection error and ray distance of result vs truth.
+
+    field_deg: the calibrated field (true zenith, deg); the alignment is fitted inside it.
+    """
     check_same_sensor(result, truth)
     gu, gv, q = pixel_grid(truth, result, grid)
     flat = q.reshape(-1, 2)
@@ -245,12 +258,16 @@ def ray_error(result, truth, grid: int = DEFAULT_GRID, align: str = "auto", bin_
     ok &= np.all(np.isfinite(rt_all.direction), -1) & np.all(np.isfinite(rr_all.direction), -1)
     if ok.sum() < 10:
         raise CompareError("the result's and the truth's image circles share fewer than 10 grid pixels")
-    sel = lambda r: lm.Rays(r.origin[ok], r.direction[ok], r.valid[ok])  # noqa: E731
-    rt, rr = sel(rt_all), sel(rr_all)
+    sel = lambda r, m: lm.Rays(r.origin[m], r.direction[m], r.valid[m])  # noqa: E731
+    rt, rr = sel(rt_all, ok), sel(rr_all, ok)
     central_pair = is_central(result) and is_central(truth)
-    al = align_frames(rr, rt, align, central_pair)
+    in_field = np.ones(len(rt.origin), bool) if field_deg is None else zenith_of(rt.direction) <= field_deg
+    if in_field.sum() < 10:
+        raise CompareError(f"fewer than 10 grid pixels inside the calibrated field ({field_deg:.1f} deg)")
+    al = align_frames(sel(rr, in_field), sel(rt, in_field), align, central_pair)
     o_a, d_a = al.apply(rr.origin, rr.direction)
-    px = pd.DataFrame({"u": flat[ok, 0], "v": flat[ok, 1], "zenith_deg": zenith_of(rt.direction)})
+    px = pd.DataFrame({"u": flat[ok, 0], "v": flat[ok, 1], "zenith_deg": zenith_of(rt.direction),
+                       "in_field": in_field})
     px["angle_deg"] = angle_deg(d_a, rt.direction)
     for dist, name in zip(distances, ("reproj_1m_px", "reproj_10m_px")):
         P = rt.point_at(np.full(len(px), float(dist)))
@@ -262,7 +279,7 @@ def ray_error(result, truth, grid: int = DEFAULT_GRID, align: str = "auto", bin_
     amap = np.full(flat.shape[0], np.nan)
     amap[ok] = px["angle_deg"].to_numpy()
     bins = _binned(px, "zenith_deg", ["angle_deg", "reproj_1m_px", "reproj_10m_px", "ray_dist_mm"], bin_deg)
-    return RayError(px, bins, al, gu, gv, amap.reshape(q.shape[:2]), central_pair)
+    return RayError(px, bins, al, gu, gv, amap.reshape(q.shape[:2]), central_pair, field_deg)
 
 
 # --- residuals -------------------------------------------------------------------------------
@@ -467,10 +484,15 @@ def compare(lens, truth, residuals: pd.DataFrame | None = None, held_out_corners
             label: str = "result", grid: int = DEFAULT_GRID, align: str = "auto", bin_deg: float = DEFAULT_BIN_DEG,
             split_deg: float | None = None) -> Comparison:
     """Every SPEC 7 comparison of one calibrated lens with its truth."""
-    c = Comparison(label, lens, truth, ray_error(lens, truth, grid=grid, align=align, bin_deg=bin_deg))
+    field = None
+    if residuals is not None:
+        resid = with_true_zenith(residuals, truth)
+        field = float(resid["zenith_true"].quantile(FIELD_QUANTILE)) if len(resid) else None
+    c = Comparison(label, lens, truth, ray_error(lens, truth, grid=grid, align=align, bin_deg=bin_deg,
+                                                 field_deg=field))
     c.split_deg = split_deg if split_deg is not None else split_zenith(lens, truth)
     if residuals is not None:
-        c.residuals = with_true_zenith(residuals, truth)
+        c.residuals = resid
         c.residual_bins = residuals_vs_zenith(c.residuals, bin_deg)
         c.stats = residual_stats(c.residuals["du"], c.residuals["dv"])
         if c.split_deg is not None:

@@ -324,3 +324,19 @@ def test_cli_bad_inputs_are_one_line_errors(result_files, tmp_path, capsys, case
     assert rc == 2 and len(err.splitlines()) == 1 and err.startswith("hhcal compare: error:")
     assert {"missing_residuals": "residuals", "wrong_size": "1024x1024", "missing_result": "nothing.toml"}[case] in err
     assert not (tmp_path / "out").exists()
+
+
+def test_alignment_inside_the_calibrated_field_ignores_the_rim(strong):
+    """A result exact up to rho_s but without the pupil shift beyond: aligned inside the field,
+    the field stays exact; aligned over the whole circle, the rim's error leaks inward."""
+    result = central_copy(strong)
+    field = float(strong.zenith(strong.rho_s)) - 1.0
+    inside = C.ray_error(result, strong, grid=GRID, field_deg=field)
+    px = inside.pixels[inside.pixels["in_field"]]
+    assert px["reproj_1m_px"].max() < 1e-6 and px["ray_dist_mm"].max() < 1e-6
+    s = inside.summary()
+    assert s["reproj_1m_field_max_px"] == pytest.approx(px["reproj_1m_px"].max())
+    assert s["ray_dist_max_mm"] > 1.0 and s["reproj_1m_max_px"] > 0.1     # the rim still shows its error
+    whole = C.ray_error(result, strong, grid=GRID)
+    leaked = whole.pixels[whole.pixels["zenith_deg"] <= field]["reproj_1m_px"].max()
+    assert leaked > 1e-3

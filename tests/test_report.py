@@ -103,7 +103,9 @@ def test_summary_keys_and_consistency_with_tables(case, written):
         assert js["regions"][label]["HF"]["rms_coord"] == pytest.approx(regions.loc["HF", "rms_coord"], rel=1e-9)
         assert js["regions"][label]["NF"]["n"] + js["regions"][label]["HF"]["n"] == direct["n"]
         assert js["table1"][label]["sd_x"] == pytest.approx(direct["sd_x"], rel=1e-12)
-        ray = C.ray_error(results[label][0], truth, grid=GRID).summary()
+        field = C.with_true_zenith(results[label][2], truth)["zenith_true"].quantile(C.FIELD_QUANTILE)
+        ray = C.ray_error(results[label][0], truth, grid=GRID, field_deg=field).summary()
+        assert js["ray_error"][label]["field_deg"] == pytest.approx(field, rel=1e-12)
         assert js["ray_error"][label]["angle_p95_deg"] == pytest.approx(ray["angle_p95_deg"], rel=1e-12)
     t1 = pd.read_csv(out / "table1.csv")
     res_rows = t1[t1.kind == "residual"].set_index("key")
