@@ -120,3 +120,16 @@ def test_non_convergence_is_an_error_not_a_result(good_corners, tmp_path):
     with pytest.raises(calib.CalibError, match="did not converge"):
         calib.write_result(res, tmp_path / "r.toml")
     assert not (tmp_path / "r.toml").exists()
+
+
+def test_robust_loss_resists_outliers():
+    truth = example_lens("kb")
+    _, corners = synthetic_set(truth, 15, 9, noise_px=0.1)
+    bad = corners.sample(frac=0.03, random_state=1).index
+    corners.loc[bad, "u"] += 8.0
+    plain = calib.calibrate(corners, "kb", truth.image_size)
+    robust = calib.calibrate(corners, "kb", truth.image_size, loss="huber", f_scale=0.3)
+    std = np.array([robust.std[k] for k in ("fx", "fy", "cx", "cy")])
+    z = lambda r: np.abs(r.lens.params[:4] - truth.params[:4]) / std  # noqa: E731  (errors in reported stds)
+    assert robust.fit["converged"] and robust.fit["loss"] == "huber"
+    assert z(robust).max() < 3 and z(plain).max() > 5
