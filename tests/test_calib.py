@@ -161,3 +161,38 @@ def test_cli_writes_lens_poses_residuals_and_poses_refit(tmp_path, capsys):
     bad = main(["calibrate", str(path), "--model", "ocam", "--image-size", "64", "64", "--out", str(tmp_path / "x.toml")])
     assert bad == 2 and not (tmp_path / "x.toml").exists()
     assert "outside" in capsys.readouterr().err
+
+
+# --- the same optimum as OpenCV on its own models --------------------------------------------
+
+def _views(corners):
+    g = list(corners.groupby("pose"))
+    obj = [d[["X", "Y", "Z"]].to_numpy(np.float64).reshape(-1, 1, 3) for _, d in g]
+    img = [d[["u", "v"]].to_numpy(np.float64).reshape(-1, 1, 2) for _, d in g]
+    return obj, img
+
+
+def test_kb_and_pinhole_reach_opencvs_optimum():
+    import cv2
+
+    kb = example_lens("kb")
+    _, corners = synthetic_set(kb, 15, 12, noise_px=0.2, zenith_deg=(0, 80))
+    ours = calib.calibrate(corners, "kb", kb.image_size)
+    obj, img = _views(corners)
+    K0 = np.array([[kb.fx, 0, kb.center[0]], [0, kb.fy, kb.center[1]], [0, 0, 1.0]])
+    flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 500, 1e-15)
+    rms_cv, *_ = cv2.fisheye.calibrate(obj, img, kb.image_size, K0, np.zeros((4, 1)), flags=flags, criteria=crit)
+    print(f"\n{ours.fit['model']}: ours {ours.fit['rms_point']:.6f} px per point, OpenCV {rms_cv:.6f}")
+    assert ours.fit["rms_point"] <= rms_cv * (1 + 1e-6)
+
+    ph = _pinhole()
+    _, corners = synthetic_set(ph, 15, 12, noise_px=0.2, **SMALL_PINHOLE)
+    ours = calib.calibrate(corners, "pinhole", ph.image_size)
+    obj, img = _views(corners)
+    obj = [o.astype(np.float32) for o in obj]
+    img = [i.astype(np.float32) for i in img]
+    rms_cv, *_ = cv2.calibrateCamera(obj, img, ph.image_size, None, None,
+                                     criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 500, 1e-15))
+    print(f"\n{ours.fit['model']}: ours {ours.fit['rms_point']:.6f} px per point, OpenCV {rms_cv:.6f}")
+    assert ours.fit["rms_point"] <= rms_cv * (1 + 1e-6)
