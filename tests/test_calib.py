@@ -176,13 +176,14 @@ def test_kb_and_pinhole_reach_opencvs_optimum():
     import cv2
 
     kb = example_lens("kb")
-    _, corners = synthetic_set(kb, 15, 12, noise_px=0.2, zenith_deg=(0, 80))
+    _, corners = synthetic_set(kb, 15, 12, noise_px=0.2, zenith_deg=(0, 60))   # where cv2.fisheye converges
     ours = calib.calibrate(corners, "kb", kb.image_size)
     obj, img = _views(corners)
     K0 = np.array([[kb.fx, 0, kb.center[0]], [0, kb.fy, kb.center[1]], [0, 0, 1.0]])
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 500, 1e-15)
     rms_cv, *_ = cv2.fisheye.calibrate(obj, img, kb.image_size, K0, np.zeros((4, 1)), flags=flags, criteria=crit)
+    assert rms_cv < 0.4               # OpenCV converged: a comparison, not a formality
     print(f"\n{ours.fit['model']}: ours {ours.fit['rms_point']:.6f} px per point, OpenCV {rms_cv:.6f}")
     assert ours.fit["rms_point"] <= rms_cv * (1 + 1e-6)
 
