@@ -62,14 +62,19 @@ def _trials(truth, n_trials, seed, **opts):
 
 
 def test_c2_std_matches_its_spread_over_20_trials():
+    """c2 (issue 8) and, from the same trials, every other AME intrinsic (issue 5)."""
     truth = _strong()
-    c2, std = [], []
+    ref = gauge_fixed(truth)
+    vals, stds, names = [], [], None
     for res in _trials(truth, 20, 4, rho_s=truth.rho_s, nested=False):
-        c2.append(res.fit["pupil"]["c2"])
-        std.append(res.fit["pupil"]["c2_std"])
-    spread = np.sqrt(np.mean((np.array(c2) - truth.c2) ** 2))
-    print(f"\nc2 spread {spread:.3g}, mean reported std {np.mean(std):.3g} (ratio {spread / np.mean(std):.3f})")
-    assert abs(spread / np.mean(std) - 1) < 0.3
+        names = [n for n in res.param_names if n in res.std]
+        idx = [res.param_names.index(n) for n in names]
+        vals.append(res.lens.params[idx])
+        stds.append([res.std[n] for n in names])
+    ratio = np.sqrt(np.mean((np.array(vals) - ref.params[idx]) ** 2, axis=0)) / np.mean(stds, axis=0)
+    print("\nAME spread / reported std over 20 trials:", dict(zip(names, np.round(ratio, 3))))
+    assert abs(ratio[names.index("c2")] - 1) < 0.3
+    assert np.all(np.abs(ratio - 1) < 0.3), dict(zip(names, ratio))
 
 
 def test_central_truth_false_alarms_controlled():
