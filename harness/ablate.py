@@ -5,7 +5,7 @@
 A sweep file (TOML, strict keys) names a base study and a [factors] table of lists, crossed:
 
     name = "pupil shift vs central order"      # optional, free text (also `description`)
-    lens = "pancam_like@0.25"                  # built-in name, "name@scale" or a lens file
+    lens = "pancam_like"                       # built-in name, "name@scale" or a lens file
     scene = "ci_small.toml"                    # scene file (relative to this file) or shipped name
     seeds = [1, 2]                             # every cell runs once per seed (poses and noise follow it)
     models = ["ocam", "ame"]                   # optional: study keys of harness.pipeline
@@ -19,6 +19,24 @@ A sweep file (TOML, strict keys) names a base study and a [factors] table of lis
     [factors]                                  # lists of levels, crossed in this order
     shift_scale = [0.0, 1.0, 2.0]              # multiplies the truth's b2, c2
     central_order = [4, 6]                     # polynomial order of the central fit (and AME's f_N)
+
+Several crossed designs in one file: instead of [factors], a list of parts, each with a name,
+its own constants (factors fixed for that part) and its own [parts.factors]; top-level
+constants are shared by every part (a factor may be fixed at one level only). A cell two parts
+share runs once and appears in both parts' rows:
+
+    [[parts]]
+    name = "shift_and_order"
+    pose_mode = "near_far"
+    [parts.factors]
+    shift_scale = [0.0, 1.0]
+    [[parts]]
+    name = "observability"
+    [parts.factors]
+    distance_mm = [[1500.0, 3500.0], [500.0, 6000.0]]
+
+The lens is a built-in name, "name@scale" or a lens file relative to the sweep file; without
+one, the scene's lens. The scene's render.image_scale scales it (also for corners = "truth").
 
 Factors (FACTORS below): shift_scale, central_order, ame_variant ("both", "pupil": pupil shift
 without the hyper-hemispherical polynomial, "hh": the two-region polynomial without the pupil),
@@ -39,8 +57,13 @@ config (truth lens parameters, the normalised scene, every study key and calib o
 results are content-addressed: DIR/cells/<id>/ holds the cell's study (cell.json, summary.json
 and the pipeline's files). A cell whose summary.json exists is never recomputed, so an
 interrupted sweep continues where it stopped, and two sweeps sharing cells share the work.
-After every run DIR/results.csv (one row per cell, factors then figures, in the sweep's
-order), DIR/timings.csv (kept apart: timings differ run to run) and DIR/report.md
+After every run DIR/results.csv (one row per part, cell and seed: the part, the cell id, the
+seed, every factor's effective value, distance_ranges_mm and distance_spread, corner_noise_px,
+then the figures of the cell's summary.json: rms_central, rms_ame, improvement_percent, per
+model rms_<m>, rms_nf_<m>, rms_hf_<m>, the ray-error percentiles angle_p50/p95/max_deg_<m>,
+reproj_1m/10m_p95_px_<m>, ray_dist_p95_mm_<m>, fit_converged_<m>, and the pupil figures
+pupil_c2, pupil_std_c2, pupil_std_r_o_edge_mm, pupil_test_p_value, pupil_verdict, ...; in the
+sweep's order), DIR/timings.csv (kept apart: timings differ run to run) and DIR/report.md
 (reports.ablation) are rebuilt atomically from the finished cells. Failed cells leave
 DIR/cells/<id>/error.txt, are listed in the report, retried on the next run, and make the exit
 status 1.
@@ -73,6 +96,7 @@ import numpy as np
 import pandas as pd
 
 import lens_models as lm
+from harness.pipeline import _json_default
 from lens_models import HhcalError
 
 CELL_VERSION = 1            # bump when a change alters what a cell computes: invalidates every cell id
@@ -451,18 +475,6 @@ def _effective(levels: dict, study: dict, scene: dict) -> dict:
 
 def _canonical(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def cell_id(study: dict, observed=None) -> str:

@@ -121,7 +121,7 @@ def crossing_shifts(df: pd.DataFrame) -> list[dict]:
 
 # --- figures --------------------------------------------------------------------------------------
 
-HUE_PRIORITY = ("central_order", "shift_scale", "pose_mode", "noise_px", "ame_variant", "rho_s", "n_poses",
+HUE_PRIORITY = ("lens", "central_order", "shift_scale", "pose_mode", "noise_px", "ame_variant", "rho_s", "n_poses",
                 "distance_mm")
 
 
@@ -158,31 +158,35 @@ def _mean_over(agg: pd.DataFrame, x: str, cols: list) -> pd.DataFrame:
     return m
 
 
+def _hue(j: int):
+    return plt.get_cmap("tab10")(j % 10)
+
+
 def metric_vs(df: pd.DataFrame, agg: pd.DataFrame, x: str, metrics: dict, path, ylabel: str, title: str,
               hline=None, logy=False) -> str | None:
-    """metrics: {column: model label}; one line per metric and per combination of the other factors."""
+    """metrics: {column: model label}; one panel per model, one line per combination of the other
+    varying factors (mean over seeds, error bars: std over seeds)."""
     metrics = {c: lb for c, lb in metrics.items() if c in agg}
     if not metrics:
         return None
-    others, items = _line_groups(agg, x, df, per_group=len(metrics))
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    styles = ["-", "--", ":", "-."]
-    for j, (glabel, g) in enumerate(items):
-        m = _mean_over(g, x, list(metrics))
-        for i, (col, lb) in enumerate(metrics.items()):
+    others, items = _line_groups(agg, x, df)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5.2 * len(metrics), 4.6), sharey=True, squeeze=False)
+    for ax, (col, lb) in zip(axes[0], metrics.items()):
+        for j, (glabel, g) in enumerate(items):
+            m = _mean_over(g, x, [col])
             err = m.get(f"{col}_std")
-            ax.errorbar(m.index, m[col], yerr=None if err is None else err.fillna(0), marker="o", ms=4, capsize=3,
-                        color=plots.color(lb, i), ls=styles[j % len(styles)], alpha=0.9,
-                        label=f"{lb}" + (f" ({glabel})" if glabel else ""))
-    if hline is not None:
-        ax.axhline(hline[0], color="0.3", ls=":", lw=1, label=hline[1])
-    if logy:
-        ax.set_yscale("log")
-    ax.set_xlabel(x)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title + _averaged_note(df, x, others), fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+            ax.errorbar(m.index, m[col], yerr=None if err is None else err.fillna(0), marker="os^vD<>p"[j % 8], ms=4,
+                        capsize=3, color=_hue(j), alpha=0.9, label=glabel or lb)
+        if hline is not None:
+            ax.axhline(hline[0], color="0.3", ls=":", lw=1, label=hline[1])
+        if logy:
+            ax.set_yscale("log")
+        ax.set_title(lb, fontsize=10)
+        ax.set_xlabel(x)
+        ax.grid(alpha=0.3, which="both")
+    axes[0][0].set_ylabel(ylabel)
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(title + _averaged_note(df, x, others).replace("\n", " "), fontsize=10)
     fig.tight_layout()
     plots.save(fig, path)
     return Path(path).name
@@ -205,7 +209,8 @@ def observability_plot(df: pd.DataFrame, agg: pd.DataFrame, path) -> str | None:
         others, items = _line_groups(a, "distance_spread", df, prefer=prefer, exclude=("distance_mm",))
         for j, (glabel, g) in enumerate(items):
             m = _mean_over(g, "distance_spread", [col])
-            ax.plot(m.index, m[col], marker="o", label=glabel or "all", color=plots.color("", j))
+            ax.plot(m.index, m[col], marker="os^vD<>p"[j % 8], label=glabel or "all", color=_hue(j),
+                    ls="-" if "near_far" in glabel else "--")
         ax.set_ylabel(ylabel)
         ax.set_xscale("log")
         ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
