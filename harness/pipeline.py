@@ -21,6 +21,7 @@ A study config (TOML, strict keys), e.g. scenes/bench_default.toml:
     noise_px = 0.0                  # Gaussian noise added to the corners (px, per coordinate)
     held_out_every = 5              # every 5th pose is held out of the fit (0: none)
     shift_scale = 1.0               # multiplies the truth's pupil coefficients b2, c2
+    outlier_sigma = 5.0             # corners beyond 5 robust sigma of the AME fit are dropped, refit
     [scene_overrides]               # dotted scene keys, e.g. "render.spp" = 4
     [calib]                         # extra keyword options for calib.calibrate, per model
     ame = { }
@@ -45,7 +46,7 @@ import lens_models as lm
 from calib.tables import write_table
 
 CONFIG_KEYS = {"lens", "scene", "models", "central_order", "corners", "compare_seeded", "noise_px",
-               "held_out_every", "shift_scale", "scene_overrides", "calib", "seed"}
+               "held_out_every", "shift_scale", "outlier_sigma", "scene_overrides", "calib", "seed"}
 CORNER_SOURCES = ("blind", "seeded", "truth")
 
 
@@ -64,6 +65,7 @@ class StudyConfig:
     noise_px: float = 0.0
     held_out_every: int = 5
     shift_scale: float = 1.0
+    outlier_sigma: float = 5.0                     # reject corners beyond this many robust sigma (0: off)
     scene_overrides: dict = dataclasses.field(default_factory=dict)
     calib: dict = dataclasses.field(default_factory=dict)
     seed: int | None = None                        # overrides the scene's seed
@@ -80,6 +82,8 @@ class StudyConfig:
             raise ConfigError(f"noise_px = {self.noise_px!r}: must be >= 0")
         if self.held_out_every < 0 or self.held_out_every == 1:
             raise ConfigError(f"held_out_every = {self.held_out_every}: 0 (none) or >= 2")
+        if not np.isfinite(self.outlier_sigma) or self.outlier_sigma < 0 or 0 < self.outlier_sigma < 3:
+            raise ConfigError(f"outlier_sigma = {self.outlier_sigma!r}: 0 (off) or >= 3")
         if not np.isfinite(self.shift_scale) or self.shift_scale < 0:
             raise ConfigError(f"shift_scale = {self.shift_scale!r}: must be >= 0")
         return self
@@ -189,8 +193,10 @@ def versions() -> dict:
 
 
 # --- the study ---------------------------------------------------------------------------------
-def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False) -> dict:
-    """Run one study into out_dir; returns the summary (also written as summary.json)."""
+def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results: bool = False):
+    """Run one study into out_dir; returns the summary (also written as summary.json).
+
+    return_results: also return {model: calib.CalibResult} (with covariances), for checks."""
     from harness.render import truth_table
     from harness.scene import generate_poses, load_scene
     from reports.report import write_report
@@ -238,16 +244,29 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False) -> dict:
     write_table(fit_corners, out / "corners_fit.csv")
     train, held = split_held_out(fit_corners, cfg.held_out_every)
 
-    results = {}
+    order = {m: (cfg.central_order if m in ("ocam", "ame") else None) for m in cfg.models}
+
+    def fit(model, corners):
+        return calib.calibrate(corners, model, lens.image_size, order=order[model], **cfg.calib.get(model, {}))
+
+    # outliers judged by the most flexible model, so every model is fitted to the same corners
+    judge = "ame" if "ame" in cfg.models else cfg.models[0]
+    t1 = time.perf_counter()
+    _progress(f"calibrate {judge} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
+    first, train, rejected = fit_rejecting_outliers(lambda c: fit(judge, c), train, cfg.outlier_sigma)
+    if len(rejected):
+        write_table(rejected, out / "corners_rejected.csv")
+        _progress(f"rejected {len(rejected)} outlier corners (> {cfg.outlier_sigma:g} robust sigma under {judge})", quiet)
+    results, fitted = {}, {}
     for model in cfg.models:
-        t1 = time.perf_counter()
-        _progress(f"calibrate {model} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
-        opts = dict(cfg.calib.get(model, {}))
-        order = cfg.central_order if model in ("ocam", "ame") else None
-        res = calib.calibrate(train, model, lens.image_size, order=order, **opts)
-        results[model] = out / f"{model}.toml"
+        if model != judge:
+            t1 = time.perf_counter()
+            _progress(f"calibrate {model} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
+        res = first if model == judge else fit(model, train)
+        results[model], fitted[model] = out / f"{model}.toml", res
         calib.write_result(res, results[model])
         timings[f"calibrate_{model}_s"] = time.perf_counter() - t1
+    outliers = {"judge": judge, "sigma": cfg.outlier_sigma, "rejected": int(len(rejected))}
     _progress("compare with truth and write the report", quiet)
     t1 = time.perf_counter()
     held_out = {m: held for m in results} if len(held) else None
@@ -257,9 +276,37 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False) -> dict:
     timings["total_s"] = time.perf_counter() - t0
     summary["timings"] = timings
     summary["detector"] = detector
+    summary["outliers"] = outliers
     summary["study"] = dataclasses.asdict(cfg) | {"scene": scene.to_dict(), "lens": lens.name}
     lm.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_json_default) + "\n")
-    return summary
+    return (summary, fitted) if return_results else summary
+
+
+def fit_rejecting_outliers(fit, corners, k_sigma: float, max_rounds: int = 3, min_px: float = 0.5):
+    """Fit, drop corners whose residual exceeds k_sigma robust standard deviations, refit.
+
+    The robust sigma is 1.4826 * MAD of du and dv together, so a few gross misdetections
+    cannot inflate it; a corner is rejected only beyond min_px as well (exact corners must not
+    lose their round-off tail). k_sigma = 0 disables rejection. Returns (result, kept, rejected).
+    """
+    import pandas as pd
+
+    res = fit(corners)
+    rejected = [corners.iloc[0:0]]
+    for _ in range(max_rounds if k_sigma > 0 else 0):
+        r = res.residuals
+        d = np.concatenate([r["du"].to_numpy(), r["dv"].to_numpy()])
+        sigma = 1.4826 * np.median(np.abs(d - np.median(d)))
+        limit = max(k_sigma * sigma, min_px)
+        bad = (np.abs(r["du"]) > limit) | (np.abs(r["dv"]) > limit)
+        if not bad.any():
+            break
+        key = pd.MultiIndex.from_frame(r.loc[bad, ["pose", "corner"]])
+        drop = pd.MultiIndex.from_frame(corners[["pose", "corner"]]).isin(key)
+        rejected.append(corners[drop])
+        corners = corners[~drop].reset_index(drop=True)
+        res = fit(corners)
+    return res, corners, pd.concat(rejected, ignore_index=True)
 
 
 def detector_figures(corners, truth, out_dir) -> dict:

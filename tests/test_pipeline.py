@@ -62,3 +62,32 @@ def test_held_out_split_is_by_pose():
     train, held = split_held_out(c, 5)
     assert sorted(held["pose"].unique()) == [4, 9]
     assert set(train["pose"]).isdisjoint(held["pose"]) and len(train) + len(held) == len(c)
+
+
+class _Fit:
+    def __init__(self, residuals):
+        self.residuals = residuals
+
+
+def test_outlier_rejection_drops_gross_errors_only(rng):
+    from harness.pipeline import fit_rejecting_outliers
+
+    n = 600
+    corners = pd.DataFrame({"pose": np.repeat(np.arange(20), 30), "corner": np.tile(np.arange(30), 20)})
+    noise = pd.DataFrame({"du": rng.normal(0, 0.07, n), "dv": rng.normal(0, 0.07, n)})
+    noise.loc[[5, 77], "dv"] = [12.0, -3.0]        # two misdetections
+    calls = []
+
+    def fit(c):          # a stand-in fit whose residuals are the noise of the corners it is given
+        calls.append(len(c))
+        idx = c["pose"] * 30 + c["corner"]
+        return _Fit(pd.concat([c.reset_index(drop=True), noise.loc[idx].reset_index(drop=True)], axis=1))
+
+    res, kept, rejected = fit_rejecting_outliers(fit, corners, 5.0)
+    assert sorted(zip(rejected["pose"], rejected["corner"])) == [(0, 5), (2, 17)]
+    assert len(kept) == n - 2 and calls == [n, n - 2]
+    exact = noise * 1e-9                            # round-off residuals: nothing is an outlier
+    _, kept, rejected = fit_rejecting_outliers(lambda c: _Fit(pd.concat(
+        [c.reset_index(drop=True), exact.loc[c["pose"] * 30 + c["corner"]].reset_index(drop=True)], axis=1)),
+        corners, 5.0)
+    assert len(rejected) == 0 and len(kept) == n
