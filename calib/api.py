@@ -62,11 +62,14 @@ def _ame_extras(result, fit, obs, table, opts):
     central = ex["central"]
     result.central = finalize("ocam", central, obs, table, 0.0, opts)
     f["central_rms_coord"] = result.central.fit["rms_coord"]
+    f["variant"] = {"pupil": bool(opts.pupil), "hh": bool(opts.hh)}
+    if not opts.pupil:              # the two-region polynomial alone: no pupil figures to report
+        return
     f["pupil"] = pupil_summary(result.param_names, fit.res.x[:fit.problem.P], result.cov, ex["rho_edge"], ex["rho_s"])
     test = None
     if "nested" in ex:
         nd = ex["nested"]
-        nfit = Fit(nd["problem"], nd["res"], fit.names, nd["free"], nd["final_model"], nd["stages"])
+        nfit = Fit(nd["problem"], nd["res"], ex["nested_names"], nd["free"], nd["final_model"], nd["stages"])
         result.nested = finalize("ame", nfit, obs, table, 0.0, opts)
         result.nested.lens.fit["rho_s"] = float(nd["rho_s"])
         rho_n = nd["rho_s"]
@@ -76,6 +79,8 @@ def _ame_extras(result, fit, obs, table, opts):
         test["reject"] = bool(test["p_value"] < opts.alpha)
         test["alpha"] = float(opts.alpha)
         f["nested"] = test
+        f["rho_s_curve"]["rho_s_nested"] = [float(rho_n)]
+        f["rho_s_curve"]["rms_coord_nested"] = [float(test["rms_coord_nested"])]
     f["verdict"] = verdict(f["pupil"], test, opts.alpha, opts.pupil_tol_mm)
 
 

@@ -46,6 +46,8 @@ class Options:
     pupil_bound_mm: float = 50.0     # ame: |pupil shift| at the outermost corner bounded by this
     alternations: int = 2            # ame: extrinsic / intrinsic alternations before the joint fit
     nested: bool = True              # ame: also fit AME without pupil shift and test the pupil terms
+    pupil: bool = True               # ame: fit the pupil shift (False: the two-region polynomial alone)
+    hh: bool = True                  # ame: fit the hyper-hemispherical extension h3, h4 (False: pupil only)
     alpha: float = 0.01              # ame: significance level of the nested test
     pupil_tol_mm: float = 1.0        # ame: 3-sigma radial shift at the edge below this = "constrained"
     allow_unconverged: bool = False  # return (not raise) a fit that did not converge
@@ -171,8 +173,9 @@ class _AmeSearch:
         zen = self.work_zenith if zen is None else zen
         return lambda p: ame_model(size, n, p, rho_s, zen, check)
 
-    def free(self, pupil=None, hh=True):
+    def free(self, pupil=None, hh=None):
         n = self.n
+        hh = self.opts.hh if hh is None else (hh and self.opts.hh)
         f = np.ones(10 + n, bool)
         f[4] = False                                   # e = 0: rotation gauge (calib.gauge)
         f[6] = False                                   # a1 = 0
@@ -315,7 +318,7 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
         hi_q = min(0.85, 1.0 - 30.0 / rho.size)
         grid = np.quantile(rho, np.linspace(0.3, hi_q, opts.rho_s_grid))
     start = len(grid) // 2
-    full = _AmeSearch(obs, image_size, n, opts, True, names)
+    full = _AmeSearch(obs, image_size, n, opts, opts.pupil, names)
     full.rho_edge, full.work_zenith = float(np.max(rho)), work_zenith
     full.heuristic(grid[start], x_c)
     searched = opts.rho_s is None
@@ -344,17 +347,25 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
     rs, rms = full.curve()
     fit.extra.update(rho_s=float(res.x[P]) if searched else rho_s, rho_s_curve={"rho_s": rs, "rms_coord": rms},
                      rho_edge=full.rho_edge, central=central)
-    if opts.nested:
-        # the same fit with b2 = c2 = 0 held, from the full solution: rho_s free again, so the
-        # full model nests it exactly and the F-test compares optimum against optimum
+    if opts.nested and opts.pupil:
+        # the same fit with b2 = c2 = 0 held, from the full solution: rho_s free again (when the
+        # hh extension still depends on it), so the full model nests it exactly and the F-test
+        # compares optimum against optimum
         nest = _AmeSearch(obs, image_size, n, opts, False, names)
         nest.rho_edge, nest.work_zenith = full.rho_edge, work_zenith
         xn = res.x.copy()
         xn[6 + n:8 + n] = 0.0
-        nres, nprob, _, _ = nest.refine(xn, rho_s, bracket, lo, hi, "ame without pupil: final joint")
-        fit.extra["nested"] = {"res": nres, "problem": nprob, "rho_s": float(nres.x[P]) if searched else rho_s,
-                               "free": np.append(nest.free(), True) if searched else nest.free(),
-                               "stages": nest.stages, "final_model": _ame_final(image_size, n, None if searched else rho_s)}
+        n_free_rho = searched and opts.hh
+        rho_n = float(res.x[P]) if searched else rho_s
+        if searched and not opts.hh:
+            xn = np.concatenate([xn[:P], xn[P + 1:]])
+        nres, nprob, _, _ = nest.refine(xn, rho_n, bracket if n_free_rho else None, lo, hi,
+                                        "ame without pupil: final joint")
+        fit.extra["nested"] = {"res": nres, "problem": nprob, "rho_s": float(nres.x[P]) if n_free_rho else rho_n,
+                               "free": np.append(nest.free(), True) if n_free_rho else nest.free(),
+                               "stages": nest.stages,
+                               "final_model": _ame_final(image_size, n, None if n_free_rho else rho_n)}
+        fit.extra["nested_names"] = names + (("rho_s",) if n_free_rho else ())
     return fit
 
 
