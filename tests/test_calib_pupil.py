@@ -88,3 +88,12 @@ def test_central_truth_false_alarms_controlled():
     assert sum(flags) <= 1
     # the verdict follows the test: "measured" exactly when the no-pupil model is rejected
     assert [v.startswith("pupil shift measured") for v in verdicts] == flags
+
+
+def test_ame_variants_hold_their_terms_at_zero():
+    truth = _strong()
+    _, corners = synthetic_set(truth, 12, 5, noise_px=NOISE, **NEAR_FAR)
+    no_pupil = calib.calibrate(corners, "ame", truth.image_size, pupil=False)
+    assert no_pupil.lens.b2 == 0 and no_pupil.lens.c2 == 0 and "pupil" not in no_pupil.fit
+    no_hh = calib.calibrate(corners, "ame", truth.image_size, hh=False)
+    assert np.all(no_hh.lens.hh == 0) and "nested" in no_hh.fit and "h3" not in no_hh.std
