@@ -109,6 +109,10 @@ def finalize(model_name, fit, obs, table, seconds, opts, res=None, free_intr=Non
     lens.name = f"{model_name} fit"
     iterations = sum(s["iterations"] for s in fit.stages)
     lens.fit = fit_table(model_name, res, obs.view.size, n_free, iterations, seconds, std, sigma, opts.loss)
+    if fit.lower is not None:
+        held = [n for i, n in enumerate(names) if free_intr[i] and (res.x[i] <= fit.lower[i] or res.x[i] >= fit.upper[i])]
+        if held:                    # a parameter on its bound: its std describes the boundary, not the data
+            lens.fit["at_bound"] = held
     residuals = residuals_frame(table, obs, lens, res.residuals, Pc)
     return CalibResult(lens, poses_frame(obs, prob, res.x), residuals, std, cov, names, fit.stages)
 
