@@ -364,9 +364,15 @@ def param_errors(result, truth) -> pd.DataFrame | None:
 
     Only for same-family pairs (same model and parameter names); None otherwise. A
     parameter the calibrator held fixed (no std, e.g. the gauge z_a) gets NaN std and z.
+    ocam / ame truths are first expressed in the calibrators' affine gauge (e = 0,
+    calib.gauge): images fix only two of c, d, e, so the raw truth is not comparable.
     """
     if result.model_name != truth.model_name or tuple(result.param_names) != tuple(truth.param_names):
         return None
+    if truth.model_name in ("ocam", "ame") and result.affine[2] == 0.0:
+        from calib.gauge import gauge_fixed
+
+        truth = gauge_fixed(truth)
     std = fit_std(result)
     df = pd.DataFrame({"param": list(result.param_names), "truth": truth.params, "recovered": result.params})
     df["error"] = df.recovered - df.truth
@@ -374,8 +380,10 @@ def param_errors(result, truth) -> pd.DataFrame | None:
     with np.errstate(divide="ignore", invalid="ignore"):
         df["z"] = np.where(df["std"] > 0, df.error / df["std"], np.nan)
     if getattr(result, "rho_s", None) is not None:
-        extra = {"param": "rho_s", "truth": truth.rho_s, "recovered": result.rho_s,
-                 "error": result.rho_s - truth.rho_s, "std": np.nan, "z": np.nan}
+        s_rho = float(std["rho_s"]) if "rho_s" in std else np.nan
+        err = result.rho_s - truth.rho_s
+        extra = {"param": "rho_s", "truth": truth.rho_s, "recovered": result.rho_s, "error": err,
+                 "std": s_rho, "z": err / s_rho if s_rho > 0 else np.nan}
         df = pd.concat([df, pd.DataFrame([extra])], ignore_index=True)
     return df
 

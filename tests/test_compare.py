@@ -340,3 +340,13 @@ def test_alignment_inside_the_calibrated_field_ignores_the_rim(strong):
     whole = C.ray_error(result, strong, grid=GRID)
     leaked = whole.pixels[whole.pixels["zenith_deg"] <= field]["reproj_1m_px"].max()
     assert leaked > 1e-3
+
+
+def test_param_errors_compare_in_the_calibrators_affine_gauge():
+    """A fit reports e = 0 (calib.gauge); the same lens in that gauge has zero parameter error."""
+    from calib.gauge import gauge_fixed
+
+    truth = lm.examples.example_lens("ame")           # e = -0.001
+    assert truth.affine[2] != 0
+    table = C.param_errors(gauge_fixed(truth), truth).set_index("param")
+    assert np.all(np.abs(table["error"]) <= 1e-9 * np.maximum(1.0, np.abs(table["truth"])))
