@@ -317,6 +317,11 @@ def part_section(part: dict, df: pd.DataFrame, agg: pd.DataFrame, crossings: lis
         if len(agg) > MAX_TABLE_ROWS:
             L.append(f"\n({len(agg) - MAX_TABLE_ROWS} more rows in aggregate.csv)")
         L.append("")
+    unconv = [f"{m}: {int((df[c] == False).sum())}" for m in labels  # noqa: E712
+              if (c := f"fit_converged_{m}") in df and (df[c] == False).any()]  # noqa: E712
+    if unconv:
+        L += [f"Fits that stopped on their iteration budget (kept, fit_converged_<model> = false): "
+              f"{', '.join(unconv)} of {len(df)} rows.", ""]
     if "pupil_verdict" in df and df["pupil_verdict"].notna().any():
         L += [f"{h} Pupil verdicts", ""]
         keys = varying(df)
