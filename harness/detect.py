@@ -50,11 +50,13 @@ from lens_models import HhcalError
 HANDEDNESS = 1.0            # sign of cross(dP/di, dP/dj) in (u, v): board +z away from the camera
 SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
 CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-WIN_FRACTION = 0.4          # cornerSubPix half-window as a fraction of the nearest-neighbour spacing
+WIN_FRACTION = 0.3          # cornerSubPix half-window as a fraction of the free neighbourhood (local_scale)
+WIN_FLOOR, WIN_NEIGHBOUR = 5, 0.45   # ... but at least 5 px, where that stays within 0.45 of the neighbour distance
 WIN_MIN, WIN_MAX = 2, 20    # half-window bounds, px
 MIN_COLOUR_CONTRAST = 0.05  # median |square - its neighbours| as a fraction of the image's range
 PARITY_AGREEMENT = 0.9      # fraction of squares whose colour must fit one orientation
-MIN_X_SCORE = 0.3           # x_junction_score a refined corner must reach
+MIN_X_SCORE = 0.3           # below this x_junction_score a refined corner is re-started from its neighbours
+EDGE_SCORE = -0.5           # below this (after the re-start) it sits on an edge: the grid is rejected
 MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 REPORT_COLUMNS = ["pose", "path", "ok", "n_corners", "detector", "reason"]   # reason: why not, or a note
@@ -151,6 +153,142 @@ def _upsampled(finder, factor=2):
     return run
 
 
+# --- a grid grower for boards OpenCV's finders miss (strongly curved, sheared HH boards) ---------
+
+def saddle_candidates(img: np.ndarray, sigmas=(1.0, 1.6, 2.5, 4.0), rel: float = 0.08):
+    """Saddle points of the image (det Hessian < 0, scale-normalised, best scale), refined and kept
+    when they are X junctions: (points (n, 2), scale (n,))."""
+    f = img.astype(np.float64)
+    best = np.zeros_like(f)
+    scale = np.zeros_like(f)
+    for s in sigmas:
+        gxx = ndimage.gaussian_filter(f, s, order=(0, 2))
+        gyy = ndimage.gaussian_filter(f, s, order=(2, 0))
+        gxy = ndimage.gaussian_filter(f, s, order=(1, 1))
+        r = -(gxx * gyy - gxy ** 2) * s ** 4
+        better = r > best
+        best, scale = np.where(better, r, best), np.where(better, s, scale)
+    if not (best > 0).any():
+        return np.zeros((0, 2)), np.zeros(0)
+    thr = rel * np.percentile(best[best > 0], 99.9)
+    ys, xs = np.nonzero((best == ndimage.maximum_filter(best, size=5)) & (best > thr))
+    pts, sc = np.stack([xs, ys], -1).astype(np.float64), scale[ys, xs]
+    q, _, _ = refine_corners(img, pts, np.maximum(np.round(1.5 * sc), 2).astype(int))
+    ok = np.isfinite(q).all(axis=1)
+    q, sc = q[ok], sc[ok]
+    corr, _ = x_junction_score(img, q, np.maximum(2 * sc, 2.0))
+    keep = corr > 0.5
+    q, sc = q[keep], sc[keep]
+    # merge duplicates (two maxima converging on one corner)
+    if len(q) > 1:
+        d = np.linalg.norm(q[:, None] - q[None], axis=-1) + np.eye(len(q)) * 1e9
+        dup = np.any(np.triu(d < 1.0), axis=0)
+        q, sc = q[~dup], sc[~dup]
+    return q, sc
+
+
+def edge_links(img: np.ndarray, pts: np.ndarray, k: int = 8) -> np.ndarray:
+    """Pairs (m, 2) of points joined by a board edge: along the segment, the two sides differ
+    strongly and consistently in colour (a diagonal pair's segment crosses one square: no edge)."""
+    n = len(pts)
+    if n < 2:
+        return np.zeros((0, 2), int)
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    nb = np.argsort(d, axis=1)[:, 1:min(k, n - 1) + 1]
+    a = np.repeat(np.arange(n), nb.shape[1])
+    b = nb.ravel()
+    a, b = np.minimum(a, b), np.maximum(a, b)
+    pairs = np.unique(np.stack([a, b], -1), axis=0)
+    p, q = pts[pairs[:, 0]], pts[pairs[:, 1]]
+    seg = q - p
+    length = np.linalg.norm(seg, axis=-1)
+    normal = np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-9)[:, None]
+    off = np.clip(0.12 * length, 0.8, 2.5)[:, None]
+    t = np.array([0.3, 0.5, 0.7])
+    mid = p[:, None] + t[None, :, None] * seg[:, None]                       # (m, 3, 2)
+    left = mid + (off * normal)[:, None]
+    right = mid - (off * normal)[:, None]
+    sample = lambda x: ndimage.map_coordinates(img, [x[..., 1].ravel(), x[..., 0].ravel()], order=1,
+                                               mode="nearest").reshape(x.shape[:-1])
+    diff = sample(left) - sample(right)
+    contrast = float(np.percentile(img, 95) - np.percentile(img, 5)) or 1e-6
+    strong = np.abs(diff) > 0.35 * contrast
+    same_sign = np.all(np.sign(diff) == np.sign(diff[:, :1]), axis=1)
+    return pairs[np.all(strong, axis=1) & same_sign & (length > 2.0)]
+
+
+def label_grid(pts: np.ndarray, links: np.ndarray):
+    """Integer grid coordinates (n, 2) for the points reachable from the best-connected point,
+    by walking the links and keeping each point's two axis directions (NaN: not labelled)."""
+    n = len(pts)
+    nbrs = [[] for _ in range(n)]
+    for a, b in links:
+        nbrs[a].append(b)
+        nbrs[b].append(a)
+    deg = np.array([len(x) for x in nbrs])
+    ij = np.full((n, 2), np.nan)
+    if n == 0 or deg.max() < 2:
+        return ij
+    seed = int(np.argmax(deg))
+    e = [pts[b] - pts[seed] for b in nbrs[seed]]
+    ei = e[0]
+    ej = min(e[1:], key=lambda v: abs(np.dot(v, ei)) / (np.linalg.norm(v) * np.linalg.norm(ei)))
+    axes = {seed: (ei, ej)}
+    ij[seed] = 0, 0
+    taken = {(0, 0): seed}
+    queue = [seed]
+    while queue:
+        c = queue.pop(0)
+        ei, ej = axes[c]
+        for q in nbrs[c]:
+            d = pts[q] - pts[c]
+            cos = [np.dot(d, ei) / (np.linalg.norm(d) * np.linalg.norm(ei)),
+                   np.dot(d, ej) / (np.linalg.norm(d) * np.linalg.norm(ej))]
+            ax = int(np.argmax(np.abs(cos)))
+            if abs(cos[ax]) < 0.7:
+                continue
+            sgn = 1 if cos[ax] > 0 else -1
+            step = np.array([sgn, 0] if ax == 0 else [0, sgn])
+            target = tuple((ij[c] + step).astype(int))
+            if np.isfinite(ij[q, 0]):
+                continue
+            if target in taken:
+                continue
+            ij[q] = target
+            taken[target] = q
+            along = sgn * d                                   # q's axis ax, the other from q's links
+            other = ej if ax == 0 else ei
+            cand = [pts[r] - pts[q] for r in nbrs[q] if r != c]
+            if cand:
+                best = min(cand, key=lambda v: abs(np.dot(v, along)) / (np.linalg.norm(v) * np.linalg.norm(along)))
+                other = best if np.dot(best, other) > 0 else -best
+            axes[q] = (along, other) if ax == 0 else (other, along)
+            queue.append(q)
+    return ij
+
+
+def grow_grid(img8, size):
+    """Finder of last resort: saddle points linked along board edges, labelled by walking the grid.
+    Returns corners in OpenCV's order (rows of size[0]) or None."""
+    img = img8.astype(np.float32) / 255.0
+    pts, _ = saddle_candidates(img)
+    ij = label_grid(pts, edge_links(img, pts))
+    have = np.isfinite(ij[:, 0])
+    if have.sum() < size[0] * size[1]:
+        return None
+    ij = ij[have].astype(int)
+    pts = pts[have]
+    ij -= ij.min(axis=0)
+    span = tuple(ij.max(axis=0) + 1)
+    if span == (size[1], size[0]):
+        ij = ij[:, ::-1]
+    elif span != tuple(size):
+        return None
+    grid = np.full((size[1], size[0], 2), np.nan)
+    grid[ij[:, 1], ij[:, 0]] = pts
+    return None if np.isnan(grid).any() else grid.reshape(-1, 2)
+
+
 # (name, preprocessing, finder): tried in order until one finds the whole grid
 FINDERS = (
     ("sb", None, _sb),
@@ -158,6 +296,7 @@ FINDERS = (
     ("sb-x2", None, _upsampled(_sb)),
     ("classic", None, _classic),
     ("classic-x2", _clahe, _upsampled(_classic)),
+    ("grow", None, grow_grid),
 )
 
 
@@ -354,10 +493,22 @@ def local_scale(grid: np.ndarray) -> np.ndarray:
     return np.minimum(neighbour_spacing(grid), cell)
 
 
-def window_sizes(spacing: np.ndarray) -> np.ndarray:
-    """cornerSubPix half-window per corner from its local spacing."""
-    w = np.floor(WIN_FRACTION * np.where(np.isfinite(spacing), spacing, 2 * WIN_MIN / WIN_FRACTION))
+def window_sizes(scale: np.ndarray, spacing: np.ndarray | None = None) -> np.ndarray:
+    """cornerSubPix half-window per corner: a fraction of its free neighbourhood (local_scale), but
+    at least WIN_FLOOR px where the nearest neighbour corner is far enough (thin foreshortened cells
+    are better served by a window that spans their far edges than by a few noisy pixels; measured
+    on renders against truth), never reaching a neighbour corner."""
+    scale = np.where(np.isfinite(scale), scale, 2 * WIN_MIN / WIN_FRACTION)
+    w = np.floor(WIN_FRACTION * scale)
+    if spacing is not None:
+        spacing = np.where(np.isfinite(spacing), spacing, scale)
+        w = np.maximum(w, np.minimum(WIN_FLOOR, np.floor(WIN_NEIGHBOUR * spacing)))
     return np.clip(w, WIN_MIN, WIN_MAX).astype(int)
+
+
+def grid_windows(grid: np.ndarray) -> np.ndarray:
+    """(n,) half-windows for the corners of a (ny, nx, 2) grid (NaN where absent)."""
+    return window_sizes(local_scale(grid).ravel(), neighbour_spacing(grid).ravel())
 
 
 def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray):
@@ -461,20 +612,21 @@ def detect_blind(img: np.ndarray, board: Board) -> ImageResult:
         if not np.all(grid_handedness(refined) == HANDEDNESS):
             raise ImageError("subpixel refinement folded the grid: ambiguous detection")
         check_rows(refined)
-        bad = np.nonzero(~_is_x_junction(img, refined).ravel())[0]
+        bad = np.nonzero(~_is_x_junction(img, refined, EDGE_SCORE).ravel())[0]
         if len(bad):
-            raise ImageError(f"{len(bad)} refined corners are not chessboard corners (first: id {bad[0]}): "
-                             "partial or ambiguous detection")
+            raise ImageError(f"{len(bad)} refined corners lie on a straight edge, not a corner (first: id "
+                             f"{bad[0]}): partial or ambiguous detection")
     except ImageError as exc:
         return _empty(board, str(exc), name)
     return ImageResult(uv, sigma, f"{name}+subpix", "", "" if note == "parity" else note)
 
 
-def _is_x_junction(img, grid):
-    """(ny, nx) mask: the point is a chessboard corner (point-symmetric ring, see x_junction_score)."""
+def _is_x_junction(img, grid, threshold=None):
+    """(ny, nx) mask: the point looks like a chessboard corner (point-symmetric ring, see
+    x_junction_score) at the given score threshold (MIN_X_SCORE by default)."""
     scale = local_scale(grid).ravel()
     corr, _ = x_junction_score(img, grid.reshape(-1, 2), np.maximum(0.3 * scale, 1.5))
-    return (corr > MIN_X_SCORE).reshape(grid.shape[:2])
+    return (corr > (MIN_X_SCORE if threshold is None else threshold)).reshape(grid.shape[:2])
 
 
 def predict_from_neighbours(grid: np.ndarray) -> np.ndarray:
@@ -498,12 +650,17 @@ def _repair_edge_points(img, grid, sigma):
     if not bad.any():
         return grid.reshape(-1, 2), sigma
     start = predict_from_neighbours(grid).reshape(-1, 2)
-    win = window_sizes(local_scale(grid).ravel())
+    win = grid_windows(grid)
     sel = bad.ravel()
     new, sig, _ = refine_corners(img, start[sel], win[sel])
     uv = grid.reshape(-1, 2).copy()
-    uv[sel], sigma = new, sigma.copy()
-    sigma[sel] = sig
+    radius = np.maximum(0.3 * local_scale(grid).ravel()[sel], 1.5)
+    ok = np.isfinite(new).all(axis=1)
+    better = ok & (x_junction_score(img, np.where(ok[:, None], new, 0.0), radius)[0]
+                   > x_junction_score(img, uv[sel], radius)[0])      # keep the re-start only if it helps
+    idx = np.nonzero(sel)[0][better]
+    sigma = sigma.copy()
+    uv[idx], sigma[idx] = new[better], sig[better]
     return uv, sigma
 
 
@@ -514,7 +671,7 @@ def refine_grid(img: np.ndarray, grid: np.ndarray):
     out = np.full_like(uv, np.nan, dtype=np.float64)
     sigma = np.full(len(uv), np.nan)
     if have.any():
-        win = window_sizes(local_scale(grid).ravel())[have]
+        win = grid_windows(grid)[have]
         out[have], sigma[have], _ = refine_corners(img, uv[have], win)
     return out, sigma
 
@@ -529,7 +686,7 @@ def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: 
         return _empty(board, "no visible corner to refine", "seeded")
     uv = np.full((board.n, 2), np.nan)
     sigma = np.full(board.n, np.nan)
-    uv[have], sigma[have], _ = refine_corners(img, start[have], window_sizes(spacing)[have])
+    uv[have], sigma[have], _ = refine_corners(img, start[have], grid_windows(grid)[have])
     inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= img.shape[1] - 1) & (uv[:, 1] <= img.shape[0] - 1)
     uv[~inside], sigma[~inside] = np.nan, np.nan
     return ImageResult(uv, sigma, "seeded+subpix")
