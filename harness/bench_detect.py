@@ -66,7 +66,7 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
         ours.append(t_ours)
         found_sb += bool(ok_sb)
         found_ours += res.ok
-        print(f"bench-detect {size}px [{i + 1}/{len(ds.image_paths)}]: ours {t_ours:.2f} s ({res.detector or res.reason}), "
+        print(f"bench-detect {size}px [{i + 1}/{len(ds.image_paths)}]: ours {t_ours:.2f} s ({res.detector if res.ok else 'no board: ' + res.reason}), "
               f"SB alone {t_sb:.2f} s ({'found' if ok_sb else 'not found'})", file=sys.stderr, flush=True)
     n = len(ds.image_paths)
     return {"size": size, "images": n, "ours_s": statistics.mean(ours), "sb_s": statistics.mean(sb),

@@ -529,12 +529,10 @@ def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray):
 
 
 def foerstner_sigma(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray) -> np.ndarray:
-    """Per-coordinate standard deviation of each corner from the gradient-orthogonality fit.
-
-    Each pixel p of the window gives a line constraint g^T q = g^T p; with A = sum(w g g^T) and
-    residuals e = g^T (p - q), cov(q) ~ s^2 A^-1 with s^2 = sum(w e^2) / (sum(w) - 2) in the
-    weighted sense; sigma = sqrt(trace(cov) / 2).
-    """
+    """Per-coordinate standard deviation of each corner from the gradient-orthogonality fit that
+    cornerSubPix solves: each pixel p of the window gives g^T q = g^T p; with A = sum(w g g^T) and
+    residuals e = g^T (p - q), the sandwich covariance A^-1 (sum w^2 e^2 g g^T) A^-1 (robust to
+    unequal noise; neighbouring pixels' correlation is ignored); sigma = sqrt(trace / 2)."""
     gy, gx = np.gradient(img.astype(np.float64))
     W = int(half_win.max())
     off = np.arange(-W, W + 1, dtype=np.float64)
@@ -544,17 +542,18 @@ def foerstner_sigma(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray) -> np
     inside = (np.abs(ox) <= half_win[:, None, None]) & (np.abs(oy) <= half_win[:, None, None])
     wgt = np.exp(-(ox ** 2 + oy ** 2) / (2 * np.maximum(half_win, 1)[:, None, None] ** 2)) * inside
     coords = [py.ravel(), px.ravel()]
-    gxs = ndimage.map_coordinates(gx, coords, order=1, mode="nearest").reshape(px.shape)
-    gys = ndimage.map_coordinates(gy, coords, order=1, mode="nearest").reshape(px.shape)
-    a11 = (wgt * gxs * gxs).sum((1, 2))
-    a12 = (wgt * gxs * gys).sum((1, 2))
-    a22 = (wgt * gys * gys).sum((1, 2))
-    e = gxs * ox + gys * oy                     # g^T (p - q) with q at the window centre
-    n_eff = (wgt * (gxs ** 2 + gys ** 2)).sum((1, 2)) ** 2 / np.maximum((wgt ** 2 * (gxs ** 2 + gys ** 2) ** 2).sum((1, 2)), 1e-30)
-    s2 = (wgt * e ** 2).sum((1, 2)) / np.maximum(wgt.sum((1, 2)), 1e-30) * wgt.sum((1, 2)) / np.maximum(n_eff - 2, 1.0)
-    det = a11 * a22 - a12 ** 2
-    tr_inv = (a11 + a22) / np.where(det > 0, det, np.nan)
-    return np.sqrt(s2 * tr_inv / 2)
+    g1 = ndimage.map_coordinates(gx, coords, order=1, mode="nearest").reshape(px.shape)
+    g2 = ndimage.map_coordinates(gy, coords, order=1, mode="nearest").reshape(px.shape)
+    A = np.stack([np.stack([(wgt * g1 * g1).sum((1, 2)), (wgt * g1 * g2).sum((1, 2))], -1),
+                  np.stack([(wgt * g1 * g2).sum((1, 2)), (wgt * g2 * g2).sum((1, 2))], -1)], -2)
+    e2w2 = (wgt * (g1 * ox + g2 * oy)) ** 2                 # (w e)^2 with e = g^T (p - q)
+    B = np.stack([np.stack([(e2w2 * g1 * g1).sum((1, 2)), (e2w2 * g1 * g2).sum((1, 2))], -1),
+                  np.stack([(e2w2 * g1 * g2).sum((1, 2)), (e2w2 * g2 * g2).sum((1, 2))], -1)], -2)
+    det = np.linalg.det(A)
+    Ainv = np.linalg.inv(np.where((det > 1e-30)[:, None, None], A, np.eye(2)))
+    cov = Ainv @ B @ Ainv
+    tr = np.where(det > 1e-30, cov[:, 0, 0] + cov[:, 1, 1], np.nan)
+    return np.sqrt(tr / 2)
 
 
 def check_rows(grid: np.ndarray) -> None:
