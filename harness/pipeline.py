@@ -266,7 +266,10 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
         results[model], fitted[model] = out / f"{model}.toml", res
         calib.write_result(res, results[model])
         timings[f"calibrate_{model}_s"] = time.perf_counter() - t1
-    outliers = {"judge": judge, "sigma": cfg.outlier_sigma, "rejected": int(len(rejected))}
+    outliers = {"judge": judge, "sigma": cfg.outlier_sigma, "rejected": int(len(rejected)),
+                "rejected_fraction": float(len(rejected) / max(len(train) + len(rejected), 1))}
+    if cfg.corners in detector:      # the detector's error on the corners the fits kept
+        detector[cfg.corners]["rms_coord_kept_px"] = _rms_against(train, truth)
     _progress("compare with truth and write the report", quiet)
     t1 = time.perf_counter()
     held_out = {m: held for m in results} if len(held) else None
@@ -315,12 +318,16 @@ def detector_figures(corners, truth, out_dir) -> dict:
 
     zr = zenith_report(corners, truth)
     write_zenith_report(zr, out_dir)
+    n_vis = int((truth["visible"] > 0).sum())
+    return {"rms_coord_px": _rms_against(corners, truth), "detected": int(len(corners)), "visible": n_vis,
+            "detection_rate": float(len(corners) / n_vis) if n_vis else float("nan")}
+
+
+def _rms_against(corners, truth) -> float:
+    """RMS per coordinate of corners minus their truth (matched by pose and corner id)."""
     m = corners.merge(truth[["pose", "corner", "u", "v"]], on=["pose", "corner"], suffixes=("", "_true"))
     du, dv = m["u"] - m["u_true"], m["v"] - m["v_true"]
-    n_vis = int((truth["visible"] > 0).sum())
-    return {"rms_coord_px": float(np.sqrt(np.mean(du ** 2 + dv ** 2) / 2)) if len(m) else float("nan"),
-            "detected": int(len(m)), "visible": n_vis,
-            "detection_rate": float(len(m) / n_vis) if n_vis else float("nan")}
+    return float(np.sqrt(np.mean(du ** 2 + dv ** 2) / 2)) if len(m) else float("nan")
 
 
 def _json_default(o):
