@@ -142,6 +142,11 @@ def test_rho_s_fixed_is_the_truth_value_and_number_is_used():
     assert c[2].study["calib"]["ame"]["rho_s"] == 150.0
 
 
+def test_ame_variant_maps_to_calib_options():
+    c = ablate.expand(parse(sweep_text("ame_variant = ['both', 'pupil', 'hh']", seeds="[1]")))
+    assert [x.study["calib"].get("ame", {}) for x in c] == [{}, {"hh": False}, {"pupil": False}]
+
+
 # --- cell ids -------------------------------------------------------------------------------------
 
 def test_cell_ids_are_content_addressed(tmp_path):
