@@ -56,6 +56,7 @@ WIN_MIN, WIN_MAX = 2, 20    # half-window bounds, px
 MIN_COLOUR_CONTRAST = 0.05  # median |square - its neighbours| as a fraction of the image's range
 PARITY_AGREEMENT = 0.9      # fraction of squares whose colour must fit one orientation
 MIN_X_SCORE = 0.3           # below this x_junction_score a refined corner is re-started from its neighbours
+SEEDED_MAX_MOVE = 3.0       # seeded: a corner may end at most 3x the offset (+0.5 px) from its start
 EDGE_SCORE = -0.5           # below this (after the re-start) it sits on an edge: the grid is rejected
 MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
@@ -675,8 +676,11 @@ def refine_grid(img: np.ndarray, grid: np.ndarray):
     return out, sigma
 
 
-def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: np.ndarray) -> ImageResult:
-    """Refine given start positions; windows from the spacing of the seed grid (NaN: not visible)."""
+def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: np.ndarray,
+                  max_move: float = np.inf) -> ImageResult:
+    """Refine given start positions; windows from the spacing of the seed grid (NaN: not visible).
+    A corner that moves more than max_move px from its start has run off (e.g. at the edge of the
+    image circle) and is dropped: the report's detection rate counts it as missed."""
     grid = np.asarray(seed_uv, float).reshape(board.ny, board.nx, 2)
     spacing = local_scale(grid).ravel()
     start = np.asarray(start_uv, float)
@@ -687,7 +691,8 @@ def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: 
     sigma = np.full(board.n, np.nan)
     uv[have], sigma[have], _ = refine_corners(img, start[have], grid_windows(grid)[have])
     inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= img.shape[1] - 1) & (uv[:, 1] <= img.shape[0] - 1)
-    uv[~inside], sigma[~inside] = np.nan, np.nan
+    ran_off = ~(np.linalg.norm(uv - start, axis=-1) <= max_move)
+    uv[~inside | ran_off], sigma[~inside | ran_off] = np.nan, np.nan
     return ImageResult(uv, sigma, "seeded+subpix")
 
 
@@ -742,7 +747,8 @@ def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=Tr
     """Detect every image of a rendered data set (SPEC 5): (corners_df, report_df), pose ids of the set.
 
     seeded: start from the truth plus an offset of seed_offset_px in a random direction (seeded,
-    deterministic), refine; corners that are not visible in the truth are not refined."""
+    deterministic), refine; corners that are not visible in the truth are not refined, corners that
+    end farther than 3 x seed_offset_px + 0.5 px from their start are dropped (run off)."""
     if mode not in ("blind", "seeded"):
         raise DetectError(f"mode must be blind or seeded, not {mode!r}")
     ds = _load_dataset(directory)
@@ -753,7 +759,8 @@ def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=Tr
         per_image = lambda i, img: detect_blind(img, board)  # noqa: E731
     else:
         seeds = _seed_positions(ds.truth, board, poses, seed_offset_px, seed)
-        per_image = lambda i, img: detect_seeded(img, board, *seeds[i])  # noqa: E731
+        max_move = SEEDED_MAX_MOVE * seed_offset_px + 0.5
+        per_image = lambda i, img: detect_seeded(img, board, *seeds[i], max_move=max_move)  # noqa: E731
     corners, report = _run_images(paths, board, per_image, quiet)
     index = np.asarray(poses)
     corners["pose"] = index[corners["pose"].to_numpy(dtype=int)]
