@@ -285,12 +285,15 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     return (summary, fitted) if return_results else summary
 
 
-def fit_rejecting_outliers(fit, corners, k_sigma: float, max_rounds: int = 3, min_px: float = 0.5):
+def fit_rejecting_outliers(fit, corners, k_sigma: float, max_rounds: int = 6, min_px: float = 0.5):
     """Fit, drop corners whose residual exceeds k_sigma robust standard deviations, refit.
 
     The robust sigma is 1.4826 * MAD of du and dv together, so a few gross misdetections
     cannot inflate it; a corner is rejected only beyond min_px as well (exact corners must not
-    lose their round-off tail). k_sigma = 0 disables rejection. Returns (result, kept, rejected).
+    lose their round-off tail). A gross error drags its pose and so its good neighbours, so
+    each round drops only corners beyond half the largest residual: the worst go first, and
+    their neighbours are judged again after the refit. k_sigma = 0 disables rejection.
+    Returns (result, kept, rejected).
     """
     import pandas as pd
 
@@ -300,8 +303,8 @@ def fit_rejecting_outliers(fit, corners, k_sigma: float, max_rounds: int = 3, mi
         r = res.residuals
         d = np.concatenate([r["du"].to_numpy(), r["dv"].to_numpy()])
         sigma = 1.4826 * np.median(np.abs(d - np.median(d)))
-        limit = max(k_sigma * sigma, min_px)
-        bad = (np.abs(r["du"]) > limit) | (np.abs(r["dv"]) > limit)
+        worst = np.maximum(np.abs(r["du"]), np.abs(r["dv"]))
+        bad = worst > max(k_sigma * sigma, min_px, 0.5 * worst.max())
         if not bad.any():
             break
         key = pd.MultiIndex.from_frame(r.loc[bad, ["pose", "corner"]])

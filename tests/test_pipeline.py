@@ -85,7 +85,7 @@ def test_outlier_rejection_drops_gross_errors_only(rng):
 
     res, kept, rejected = fit_rejecting_outliers(fit, corners, 5.0)
     assert sorted(zip(rejected["pose"], rejected["corner"])) == [(0, 5), (2, 17)]
-    assert len(kept) == n - 2 and calls == [n, n - 2]
+    assert len(kept) == n - 2 and calls == [n, n - 1, n - 2]     # the worst first, then the next
     exact = noise * 1e-9                            # round-off residuals: nothing is an outlier
     _, kept, rejected = fit_rejecting_outliers(lambda c: _Fit(pd.concat(
         [c.reset_index(drop=True), exact.loc[c["pose"] * 30 + c["corner"]].reset_index(drop=True)], axis=1)),
