@@ -718,7 +718,10 @@ def run_sweep(sweep: Sweep | str | Path, out_dir, *, workers: int | None = None,
     out = Path(out_dir)
     cells = expand(sweep)
     cells_dir = out / "cells"
-    unique = list({c.id: c for c in reversed(cells)}.values())[::-1]      # first occurrence, sweep order
+    first = {}
+    for c in cells:
+        first.setdefault(c.id, c)                                       # first occurrence, sweep order
+    unique = list(first.values())
     pending = [c for c in unique if not is_done(cells_dir / c.id)]
     todo = pending if max_cells is None else pending[:max(0, int(max_cells))]
     prog = Progress(len(unique), len(unique) - len(pending), not quiet)
