@@ -2,6 +2,11 @@
 on the same rendered images, at 1024 and 2048 px (issue 4).
 
     python -m harness.bench_detect [--sizes 1024 2048] [--poses 6] [--reps 2] [--out DIR]
+    python -m harness.bench_detect --accuracy [--sizes 1024 2048]
+
+--accuracy instead measures the detector against truth per 10-degree zenith bin, blind and
+seeded (0.5 px offsets), on accuracy_scene(size): the scene of tests/test_detect.py (8 boards
+wholly inside the image circle, centres within 115 degrees, 16 spp) rendered at each size.
 
 The images are a pancam_like data set rendered once per size with harness.render (cached in
 DIR/data_<size>; boards from 0 to 120 degrees zenith, 16 spp). For each image: harness.detect's
@@ -37,6 +42,42 @@ def bench_scene(size: int, poses: int) -> dict:
                   "distance_mm": [800.0, 1600.0], "tilt_deg": [0.0, 40.0]},
         "render": {"spp": 16, "sampler": "stratified", "variant": "llvm_ad_rgb", "image_scale": size / 2048},
     }
+
+
+def accuracy_scene(size: int = 1024) -> dict:
+    """The detector accuracy scene (tests/test_detect.py uses it at 1024 px): pancam_like, 8 boards
+    wholly visible with centres within 115 degrees, corners to about 124 degrees, 16 spp."""
+    return {
+        "seed": 7, "name": f"detect_check_{size}", "lens": "pancam_like",
+        "board": {"squares": [10, 7], "square_mm": 100.0},
+        "poses": {"mode": "uniform", "count": 8, "zenith_deg": [0.0, 115.0], "azimuth_deg": [0.0, 360.0],
+                  "distance_mm": [700.0, 1400.0], "tilt_deg": [0.0, 40.0]},
+        "render": {"spp": 16, "sampler": "stratified", "variant": "llvm_ad_rgb", "image_scale": size / 2048},
+    }
+
+
+def accuracy(size: int, out_dir: Path) -> str:
+    """Per-bin table (markdown) of blind and seeded detection against truth; CSV + PNG in out_dir."""
+    from .dataset import load_dataset
+    from .detect_report import write_zenith_report, zenith_report
+    from .render import render_dataset
+    from .scene import load_scene
+
+    ds_dir = render_dataset(None, load_scene(accuracy_scene(size)), out_dir / f"accuracy_{size}", progress=False)
+    truth = load_dataset(ds_dir).truth
+    reports = {}
+    for mode in ("blind", "seeded"):
+        corners, _ = D.detect_dataset(ds_dir, mode=mode, seed_offset_px=0.5, seed=3, quiet=False)
+        reports[mode] = zenith_report(corners, truth)
+        write_zenith_report(reports[mode], out_dir / f"accuracy_{size}_{mode}", f"{mode} detection, {size} px, 16 spp")
+    b, s = reports["blind"], reports["seeded"]
+    lines = [f"{size} px, 16 spp, {truth['pose'].nunique()} boards (RMS per coordinate, px)", "",
+             "| zenith (deg) | visible | blind rate | blind RMS | blind bias du, dv | seeded RMS |",
+             "|---|---|---|---|---|---|"]
+    for i in range(len(b)):
+        lines.append(f"| {b.zenith_lo[i]:.0f}-{b.zenith_hi[i]:.0f} | {b.visible[i]} | {b.rate[i]:.2f} | "
+                     f"{b.rms_coord[i]:.3f} | {b.bias_du[i]:+.3f}, {b.bias_dv[i]:+.3f} | {s.rms_coord[i]:.3f} |")
+    return "\n".join(lines)
 
 
 def _median_time(fn, reps):
@@ -88,8 +129,14 @@ def main(argv=None) -> int:
     ap.add_argument("--poses", type=int, default=6)
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "reports" / "out" / "bench_detect"))
+    ap.add_argument("--accuracy", action="store_true", help="per-zenith-bin accuracy against truth instead of timings")
     args = ap.parse_args(argv)
     out = Path(args.out)
+    if args.accuracy:
+        text = "\n\n".join(accuracy(s, out) for s in args.sizes)
+        print(text)
+        lm.atomic_write_text(out / "accuracy.md", text + "\n")
+        return 0
     rows = [bench_size(s, args.poses, args.reps, out) for s in args.sizes]
     text = table(rows)
     print(text)

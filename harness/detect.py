@@ -57,6 +57,7 @@ MIN_COLOUR_CONTRAST = 0.05  # median |square - its neighbours| as a fraction of 
 PARITY_AGREEMENT = 0.9      # fraction of squares whose colour must fit one orientation
 MIN_X_SCORE = 0.3           # below this x_junction_score a refined corner is re-started from its neighbours
 SEEDED_MAX_MOVE = 3.0       # seeded: a corner may end at most 3x the offset (+0.5 px) from its start
+MAX_PREDICTION_OFF = 0.2    # a corner farther than this x spacing from its neighbours' prediction is re-started
 EDGE_SCORE = -0.5           # below this (after the re-start) it sits on an edge: the grid is rejected
 MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
@@ -644,12 +645,14 @@ def predict_from_neighbours(grid: np.ndarray) -> np.ndarray:
 
 
 def _repair_edge_points(img, grid, sigma):
-    """cornerSubPix stays put on a straight edge when the finder's start was off the corner: such
-    points (not X junctions) are re-started from their neighbours' prediction and refined again."""
-    bad = ~_is_x_junction(img, grid)
+    """cornerSubPix stays put on a straight edge or inside a square when the finder's start was off
+    the corner: such points (not X junctions, or far from where their neighbours put them) are
+    re-started from their neighbours' prediction and refined again; the better X junction is kept."""
+    start = predict_from_neighbours(grid).reshape(-1, 2)
+    off = np.linalg.norm(grid.reshape(-1, 2) - start, axis=-1) > MAX_PREDICTION_OFF * neighbour_spacing(grid).ravel()
+    bad = ~_is_x_junction(img, grid) | off.reshape(grid.shape[:2])
     if not bad.any():
         return grid.reshape(-1, 2), sigma
-    start = predict_from_neighbours(grid).reshape(-1, 2)
     win = grid_windows(grid)
     sel = bad.ravel()
     new, sig, _ = refine_corners(img, start[sel], win[sel])

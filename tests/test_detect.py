@@ -20,6 +20,7 @@ import pandas as pd
 import pytest
 
 from harness import detect as D
+from harness.bench_detect import accuracy_scene
 from harness.detect_report import matched, zenith_report
 
 REAL_SETS = {  # prefix: (inner corners counted from the images, images, required detections)
@@ -27,15 +28,6 @@ REAL_SETS = {  # prefix: (inner corners counted from the images, images, require
     "Fisheye2_": ((8, 6), 16, 12),
     "Fisheye190deg": ((7, 6), 8, 6),
 }
-
-SCENE = {
-    "seed": 7, "name": "detect_check", "lens": "pancam_like",
-    "board": {"squares": [10, 7], "square_mm": 100.0},
-    "poses": {"mode": "uniform", "count": 8, "zenith_deg": [0.0, 115.0], "azimuth_deg": [0.0, 360.0],
-              "distance_mm": [700.0, 1400.0], "tilt_deg": [0.0, 40.0]},
-    "render": {"spp": 16, "sampler": "stratified", "variant": "llvm_ad_rgb", "image_scale": 0.5},
-}
-
 
 def _real_paths(shared, prefix):
     d = shared / "data" / "ocamcalib"
@@ -188,7 +180,7 @@ def rendered(tmp_path_factory):
 def _scene():
     from harness.scene import load_scene
 
-    return load_scene(SCENE)
+    return load_scene(accuracy_scene(1024))
 
 
 def test_scene_boards_are_wholly_visible(rendered):
