@@ -25,6 +25,7 @@ A study config (TOML, strict keys), e.g. scenes/bench_default.toml:
     [scene_overrides]               # dotted scene keys, e.g. "render.spp" = 4
     [calib]                         # extra keyword options for calib.calibrate, per model
     ame = { }
+    [report]                        # reports.report.write_report options: grid, bin_deg
 
 A plain scene file (SPEC 4) is also accepted as a config: the lens is then the scene's own
 (its `lens` key), else pancam_like.
@@ -46,7 +47,8 @@ import lens_models as lm
 from calib.tables import write_table
 
 CONFIG_KEYS = {"lens", "scene", "models", "central_order", "corners", "compare_seeded", "noise_px",
-               "held_out_every", "shift_scale", "outlier_sigma", "scene_overrides", "calib", "seed"}
+               "held_out_every", "shift_scale", "outlier_sigma", "scene_overrides", "calib", "report", "seed"}
+REPORT_KEYS = {"grid", "bin_deg"}
 CORNER_SOURCES = ("blind", "seeded", "truth")
 
 
@@ -68,6 +70,7 @@ class StudyConfig:
     outlier_sigma: float = 5.0                     # reject corners beyond this many robust sigma (0: off)
     scene_overrides: dict = dataclasses.field(default_factory=dict)
     calib: dict = dataclasses.field(default_factory=dict)
+    report: dict = dataclasses.field(default_factory=dict)   # write_report options (grid, bin_deg)
     seed: int | None = None                        # overrides the scene's seed
 
     def validate(self):
@@ -82,6 +85,9 @@ class StudyConfig:
             raise ConfigError(f"noise_px = {self.noise_px!r}: must be >= 0")
         if self.held_out_every < 0 or self.held_out_every == 1:
             raise ConfigError(f"held_out_every = {self.held_out_every}: 0 (none) or >= 2")
+        bad_report = sorted(set(self.report) - REPORT_KEYS)
+        if bad_report:
+            raise ConfigError(f"report: unknown key {bad_report[0]!r} (allowed: {', '.join(sorted(REPORT_KEYS))})")
         if not np.isfinite(self.outlier_sigma) or self.outlier_sigma < 0 or 0 < self.outlier_sigma < 3:
             raise ConfigError(f"outlier_sigma = {self.outlier_sigma!r}: 0 (off) or >= 3")
         if not np.isfinite(self.shift_scale) or self.shift_scale < 0:
@@ -264,7 +270,8 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
             _progress(f"calibrate {model} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
         res = first if model == judge else fit(model, train)
         results[model], fitted[model] = out / f"{model}.toml", res
-        calib.write_result(res, results[model])
+        # a fit kept despite not converging (allow_unconverged) is written, its [fit] says so
+        calib.write_result(res, results[model], force=bool(cfg.calib.get(model, {}).get("allow_unconverged")))
         timings[f"calibrate_{model}_s"] = time.perf_counter() - t1
     outliers = {"judge": judge, "sigma": cfg.outlier_sigma, "rejected": int(len(rejected)),
                 "rejected_fraction": float(len(rejected) / max(len(train) + len(rejected), 1))}
@@ -274,7 +281,7 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     t1 = time.perf_counter()
     held_out = {m: held for m in results} if len(held) else None
     summary = write_report(out, truth=lens, results=results, held_out=held_out, timings=timings,
-                           versions=versions())
+                           versions=versions(), **cfg.report)
     timings["report_s"] = time.perf_counter() - t1
     timings["total_s"] = time.perf_counter() - t0
     summary["timings"] = timings
