@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 STAMP := .venv/.hhcal-installed
 
-.PHONY: setup test synth-bench bench-models bench-render bench-detect bench-calib ablation clean
+.PHONY: setup test synth-bench bench-models bench-render bench-detect bench-calib ablation ablation-ci clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,9 @@ bench-calib: $(STAMP)
 
 ablation: $(STAMP)
 	.venv/bin/hhcal ablate --sweep scenes/ablation_default.toml --out reports/out/ablation
+
+ablation-ci: $(STAMP)
+	.venv/bin/hhcal ablate --sweep scenes/ablation_ci.toml --out reports/out/ablation_ci
 
 clean:
 	rm -rf .venv reports/out .cache
