@@ -98,6 +98,7 @@ import pandas as pd
 import lens_models as lm
 from harness.pipeline import _json_default
 from lens_models import HhcalError
+from lens_models.errors import read_text
 
 CELL_VERSION = 1            # bump when a change alters what a cell computes: invalidates every cell id
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -342,12 +343,7 @@ def _build_sweep(d: dict, path: str, folder: Path) -> Sweep:
 
 def load_sweep(path) -> Sweep:
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SweepError(f"{path}: no such sweep file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path, "sweep file", SweepError)
     return parse_sweep(text, path, path.parent)
 
 

@@ -68,6 +68,7 @@ import pandas as pd
 
 import lens_models as lm
 from lens_models import HhcalError
+from lens_models.errors import read_text
 from lens_models import tomlw
 
 MIN_VISIBLE_FRACTION = 0.25
@@ -361,12 +362,7 @@ def load_scene(path_or_dict) -> Scene:
     path = Path(path_or_dict)
     if not path.exists() and not path.suffix and (_SCENES / f"{path}.toml").exists():
         path = _SCENES / f"{path}.toml"       # a shipped scene by name
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SceneError(f"{path}: no such scene file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path, "scene file", SceneError)
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -58,11 +58,10 @@ class AmeModel(RadialModel):
     def scaled(self, s):
         s = float(s)
         i = np.arange(self.poly.size)
-        return type(self)(
-            (round(self.image_size[0] * s), round(self.image_size[1] * s)),
-            (self.center + 0.5) * s - 0.5, self.affine, self.poly * s ** (1.0 - i), self.rho_s * s,
-            (self.hh[0] / s ** 2, self.hh[1] / s ** 3), self.z_a, self.b2 / s ** 2, self.c2 / s ** 2,
-            self.max_zenith_deg, self.name + f"@{s:g}" if self.name else "")
+        size, center, name = self._scaled_frame(s)
+        return type(self)(size, center, self.affine, self.poly * s ** (1.0 - i), self.rho_s * s,
+                          (self.hh[0] / s ** 2, self.hh[1] / s ** 3), self.z_a, self.b2 / s ** 2, self.c2 / s ** 2,
+                          self.max_zenith_deg, name)
 
     def meridian(self, rho, ops=NUMPY):
         t = ops.maximum(rho - self.rho_s, 0.0)

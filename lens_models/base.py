@@ -106,6 +106,11 @@ class LensModel:
     def param_dict(self) -> dict:
         return dict(zip(self.param_names, self.params.tolist()))
 
+    def _scaled_frame(self, s: float):
+        """Image size, centre and name of this lens scaled by s (SPEC 3: pixel centres at integers)."""
+        size = (round(self.image_size[0] * s), round(self.image_size[1] * s))
+        return size, (self.center + 0.5) * s - 0.5, self.name + f"@{s:g}" if self.name else ""
+
     def __repr__(self):
         vals = ", ".join(f"{k}={v:.6g}" for k, v in self.param_dict().items())
         return f"<{self.model_name} {self.name!r} {self.image_size[0]}x{self.image_size[1]}: {vals}>"

@@ -7,3 +7,16 @@ class HhcalError(ValueError):
 
 class LensFileError(HhcalError):
     """A lens file (or OCamCalib result file) that cannot be used, with a one-line reason."""
+
+
+def read_text(path, what: str, error: type = HhcalError) -> str:
+    """The text of a user's file, or `error` with one line: '<path>: no such <what>'."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read ({exc})") from None

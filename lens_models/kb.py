@@ -58,8 +58,8 @@ class KbModel(LensModel):
 
     def scaled(self, s):
         s = float(s)
-        return type(self)((round(self.image_size[0] * s), round(self.image_size[1] * s)), (self.center + 0.5) * s - 0.5,
-                          self.fx * s, self.fy * s, self.k, self.max_zenith_deg, self.name + f"@{s:g}" if self.name else "")
+        size, center, name = self._scaled_frame(s)
+        return type(self)(size, center, self.fx * s, self.fy * s, self.k, self.max_zenith_deg, name)
 
     def zenith(self, rho):
         """Zenith (deg) at radius rho measured in units of fx (rho = fx * theta_d)."""

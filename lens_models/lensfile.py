@@ -12,7 +12,7 @@ from . import tomlw
 from .ame import AmeModel
 from .atomic import atomic_write_text
 from .base import model_class
-from .errors import LensFileError
+from .errors import LensFileError, read_text
 from .kb import KbModel
 from .ocam import OcamModel
 from .pinhole import PinholeModel
@@ -129,12 +129,7 @@ def loads(text: str, source: str = "lens", check: bool = True):
 def load(path, check: bool = True):
     """Read a lens file (SPEC 3) or an OCamCalib calib_results.txt."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise LensFileError(f"{path}: no such lens file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LensFileError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path, "lens file", LensFileError)
     try:
         return loads(text, str(path), check)
     except LensFileError as exc:

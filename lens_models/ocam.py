@@ -38,10 +38,8 @@ class OcamModel(RadialModel):
     def scaled(self, s):
         s = float(s)
         i = np.arange(self.poly.size)
-        return type(self)(
-            (round(self.image_size[0] * s), round(self.image_size[1] * s)),
-            (self.center + 0.5) * s - 0.5, self.affine, self.poly * s ** (1.0 - i),
-            self.max_zenith_deg, self.name + f"@{s:g}" if self.name else "")
+        size, center, name = self._scaled_frame(s)
+        return type(self)(size, center, self.affine, self.poly * s ** (1.0 - i), self.max_zenith_deg, name)
 
     def meridian(self, rho, ops=NUMPY):
         f = horner(self.poly, rho)

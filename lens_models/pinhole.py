@@ -68,8 +68,8 @@ class PinholeModel(LensModel):
 
     def scaled(self, s):
         s = float(s)
-        return type(self)((round(self.image_size[0] * s), round(self.image_size[1] * s)), (self.center + 0.5) * s - 0.5,
-                          self.fx * s, self.fy * s, self.dist, self.max_zenith_deg, self.name + f"@{s:g}" if self.name else "")
+        size, center, name = self._scaled_frame(s)
+        return type(self)(size, center, self.fx * s, self.fy * s, self.dist, self.max_zenith_deg, name)
 
     def zenith(self, rho):
         """Zenith (deg) at distorted radius rho (units of fx), radial terms only."""

@@ -98,10 +98,9 @@ class RayTableModel(RadialModel):
 
     def scaled(self, s):
         s = float(s)
-        return type(self)((round(self.image_size[0] * s), round(self.image_size[1] * s)),
-                          (self.center + 0.5) * s - 0.5, self.affine, self.rho_knots * s, self.zenith_knots,
-                          self.pupil_r_knots, self.pupil_z_knots, self.max_zenith_deg,
-                          self.name + f"@{s:g}" if self.name else "")
+        size, center, name = self._scaled_frame(s)
+        return type(self)(size, center, self.affine, self.rho_knots * s, self.zenith_knots,
+                          self.pupil_r_knots, self.pupil_z_knots, self.max_zenith_deg, name)
 
     def to_dict(self):
         return {"center": self.center.tolist(), "affine": self.affine.tolist(),
