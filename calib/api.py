@@ -57,7 +57,7 @@ def _ame_extras(result, fit, obs, table, opts):
     ex = fit.extra
     f = result.lens.fit
     f["rho_s"] = float(ex["rho_s"])
-    f["rho_s_search"] = "fixed" if opts.rho_s is not None else "grid of joint fits, then joint LM with rho_s free"
+    f["rho_s_search"] = "fixed" if opts.rho_s is not None else "every grid point a warm-started joint fit, Brent in the best grid cell, then joint LM with rho_s free"
     f["rho_s_curve"] = dict(ex["rho_s_curve"])
     central = ex["central"]
     result.central = finalize("ocam", central, obs, table, 0.0, opts)
@@ -67,6 +67,8 @@ def _ame_extras(result, fit, obs, table, opts):
         return
     f["pupil"] = pupil_summary(result.param_names, fit.res.x[:fit.problem.P], result.cov, ex["rho_edge"], ex["rho_s"])
     test = None
+    if "nested_unavailable" in ex:      # recorded, never tested with a fit that is not an optimum
+        f["nested"] = {"available": False, "reason": ex["nested_unavailable"]}
     if "nested" in ex:
         nd = ex["nested"]
         nfit = Fit(nd["problem"], nd["res"], ex["nested_names"], nd["free"], nd["final_model"], nd["stages"])
@@ -75,6 +77,7 @@ def _ame_extras(result, fit, obs, table, opts):
         rho_n = nd["rho_s"]
         ssr = lambda r: float(np.sum(r.weights * r.residuals ** 2))  # noqa: E731
         test = nested_test(ssr(fit.res), f["n_params"], ssr(nd["res"]), fit.res.residuals.size)
+        test["available"] = True
         test["rho_s_nested"] = float(rho_n)
         test["reject"] = bool(test["p_value"] < opts.alpha)
         test["alpha"] = float(opts.alpha)

@@ -5,7 +5,7 @@ ocam    Scaramuzza 2006 / OCamCalib: linear extrinsics and polynomial with a cen
 ame     Simioni et al. 2024, section 3.3: the central fit first; AME intrinsics refined from
         it with the pupil shift added (bounded to the lens size); then the hyper-hemispherical
         polynomial extension; alternating extrinsic / intrinsic refinement; a final joint
-        refinement. z_a = 0 (gauge, SPEC 2.2). rho_s by an outer 1-D search (grid of joint fits, then
+        refinement. z_a = 0 (gauge, SPEC 2.2). rho_s by an outer 1-D search (every grid point a joint fit, Brent in the best cell, then
         a joint LM with rho_s free inside the best grid cell), its curve kept. The same final
         fit without the pupil terms gives the nested model for the pupil test (calib.pupil).
 kb      Kannala-Brandt: poses from the central linear init, a linear fit of theta_d, joint LM.
@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field, fields
 
 import numpy as np
+import scipy.optimize
 
 from lens_models import AmeModel, KbModel, OcamModel, PinholeModel
 
@@ -41,7 +42,9 @@ class Options:
     max_iter: int = 200
     center_search: bool = True
     rho_s: float | None = None       # ame: fixed rho_s (px) instead of the search
-    rho_s_grid: int = 9              # ame: grid of the rho_s search (walked downhill from its middle)
+    rho_s_grid: int = 9              # ame: grid of the rho_s search (every point fitted)
+    rho_s_xtol: float = 1.0          # ame: px, tolerance of the Brent refinement inside the best grid cell
+    rho_s_brent_iter: int = 10       # ame: iteration cap of that Brent refinement
     search_iter: int = 25            # ame: iteration cap of each fit inside the rho_s search
     pupil_bound_mm: float = 50.0     # ame: |pupil shift| at the outermost corner bounded by this
     alternations: int = 2            # ame: extrinsic / intrinsic alternations before the joint fit
@@ -243,19 +246,29 @@ class _AmeSearch:
         return res.cost if np.isfinite(res.cost) else np.inf
 
     def search(self, grid, start_index):
-        """Walk the grid downhill from the heuristic's rho_s (each point a warm-started joint fit)
-        until both neighbours cost more; (best rho_s, its bracket). Far, poor cells are never fitted."""
-        k = start_index
-        cost = {k: self.cost(grid[k])}
-        while True:
-            for j in (k - 1, k + 1):
-                if 0 <= j < len(grid) and j not in cost:
-                    cost[j] = self.cost(grid[j])
-            best = min(cost, key=cost.get)
-            if best == k:
-                break
-            k = best
-        return float(grid[k]), (float(grid[max(k - 1, 0)]), float(grid[min(k + 1, len(grid) - 1)]))
+        """The whole grid, then a bounded Brent search inside the best grid cell; (best rho_s, its bracket).
+
+        The rho_s profile is not unimodal (each point is itself a local optimum of the joint
+        fit), so every grid point is fitted: outward from the heuristic's rho_s, each fit
+        warm-started from its neighbour with capped iterations. Brent then refines the best
+        point between its two grid neighbours; the bracket returned is the evaluated points
+        on either side of the best one.
+        """
+        n = len(grid)
+        for k in [start_index, *range(start_index + 1, n), *range(start_index - 1, -1, -1)]:
+            self.cost(grid[k])
+        costs = np.array([self.cost(g) for g in grid])
+        if not np.isfinite(costs).any():
+            raise CalibError("ame rho_s search: no grid value of rho_s gives a finite fit")
+        k = int(np.argmin(costs))
+        lo, hi = float(grid[max(k - 1, 0)]), float(grid[min(k + 1, n - 1)])
+        if hi > lo:
+            scipy.optimize.minimize_scalar(self.cost, bounds=(lo, hi), method="bounded",
+                                           options={"xatol": self.opts.rho_s_xtol, "maxiter": self.opts.rho_s_brent_iter})
+        rs = np.array(sorted(self.cache))
+        best = min(rs, key=self.cost)
+        i = int(np.searchsorted(rs, best))
+        return float(best), (float(rs[max(i - 1, 0)]), float(rs[min(i + 1, rs.size - 1)]))
 
     def refine(self, x0, rho_s, bracket, lo, hi, label):
         """Final joint refinement; with a bracket, rho_s itself is free (its column by central differences).
@@ -353,20 +366,47 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
         # compares optimum against optimum
         nest = _AmeSearch(obs, image_size, n, opts, False, names)
         nest.rho_edge, nest.work_zenith = full.rho_edge, work_zenith
-        xn = res.x.copy()
-        xn[6 + n:8 + n] = 0.0
         n_free_rho = searched and opts.hh
         rho_n = float(res.x[P]) if searched else rho_s
-        if searched and not opts.hh:
-            xn = np.concatenate([xn[:P], xn[P + 1:]])
-        nres, nprob, _, _ = nest.refine(xn, rho_n, bracket if n_free_rho else None, lo, hi,
-                                        "ame without pupil: final joint")
+        nres, nprob, reason = _fit_nested(nest, res.x, x_c, P, n, rho_n, searched, n_free_rho, bracket, lo, hi)
+        if reason is not None:
+            _say(opts, f"nested no-pupil fit unavailable: {reason}")
+            fit.extra["nested_unavailable"] = reason
+            return fit
         fit.extra["nested"] = {"res": nres, "problem": nprob, "rho_s": float(nres.x[P]) if n_free_rho else rho_n,
                                "free": np.append(nest.free(), True) if n_free_rho else nest.free(),
                                "stages": nest.stages,
                                "final_model": _ame_final(image_size, n, None if n_free_rho else rho_n)}
         fit.extra["nested_names"] = names + (("rho_s",) if n_free_rho else ())
     return fit
+
+
+def _fit_nested(nest, x_full, x_central, P, n, rho_n, searched, n_free_rho, bracket, lo, hi):
+    """The no-pupil fit for the nested test: (res, problem, None), or (None, None, reason).
+
+    The same fit with b2 = c2 = 0 held, rho_s free again when the hh extension still depends
+    on it, so the full model nests it exactly and the F-test compares optimum against optimum.
+    Started from the full solution with the pupil terms zeroed; when that leaves a corner
+    outside the valid range, from the central fit (b2 = c2 = h3 = h4 = 0, valid wherever the
+    central fit was). A fit that neither start makes finite, or that does not converge, is
+    reported unavailable rather than tested.
+    """
+    def start(x):
+        x = x.copy()
+        x[6 + n:8 + n] = 0.0
+        if searched and not n_free_rho:           # rho_s fixed at the full fit's value
+            x = np.concatenate([x[:P], x[P + 1:]])
+        return x
+
+    xc = np.concatenate([x_central[:P], [rho_n], x_central[P:]]) if searched else x_central
+    tried = []
+    for label, x0 in (("full fit without pupil", start(x_full)), ("central fit", start(xc))):
+        nres, nprob, _, _ = nest.refine(x0, rho_n, bracket if n_free_rho else None, lo, hi,
+                                        f"ame without pupil: final joint from the {label}")
+        if np.isfinite(nres.cost) and nres.converged:
+            return nres, nprob, None
+        tried.append(f"from the {label}: {nres.message}")
+    return None, None, "the no-pupil fit failed (" + "; ".join(tried) + ")"
 
 
 def _ame_final(image_size, n, rho_s):

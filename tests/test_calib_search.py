@@ -1,0 +1,96 @@
+"""AME's outer rho_s search and its nested no-pupil fit: defects found downstream (issue 5).
+
+- The rho_s profile is not unimodal: a search that walks the grid downhill from its middle
+  stops in a local minimum (seen on rendered pancam_like@0.5 corners: rho_s 299.5 px against
+  the truth's 350 px, residual 0.080 px where the detector noise is 0.057 px).
+- The nested (no-pupil) fit can fail at its starting point; it must then restart from the
+  central fit, and when that fails too, be recorded as unavailable (never a crash, never a
+  p-value from a fit that is not an optimum).
+"""
+import numpy as np
+import pytest
+
+import calib
+import calib.pipelines as pl
+import lens_models as lm
+from calib.synthetic import synthetic_set
+from calib.solver import SolveResult
+
+
+class _Profile(pl._AmeSearch):
+    """The search alone, on a known profile: cost(rho_s) instead of a joint fit."""
+
+    def __init__(self, f):
+        self.f, self.cache, self.opts = f, {}, pl.Options()
+
+    def cost(self, rho_s):
+        self.cache.setdefault(float(rho_s), self.f(rho_s))
+        return self.cache[float(rho_s)]
+
+
+def test_search_finds_the_global_minimum_of_a_bumpy_profile():
+    # a shallow local minimum at the grid's middle, the global one (narrow) far above it
+    f = lambda r: 1.0 - 0.2 * np.exp(-((r - 300) / 15) ** 2) - 0.6 * np.exp(-((r - 352) / 12) ** 2)  # noqa: E731
+    grid = np.linspace(200, 400, 9)
+    s = _Profile(f)
+    best, (lo, hi) = s.search(grid, len(grid) // 2)
+    assert abs(best - 352) < 1.0
+    assert lo < best < hi
+    assert len(s.cache) >= len(grid)            # every grid point evaluated (the curve shows them)
+
+
+def test_ame_rho_s_reaches_truth_and_noise_on_a_far_minimum():
+    truth = lm.resolve("pancam_like@0.25")
+    noise = 0.05
+    _, corners = synthetic_set(truth, 16, 3, noise_px=noise, mode="near_far")
+    res = calib.calibrate(corners, "ame", truth.image_size)
+    f = res.fit
+    N = 2 * f["n_points"]
+    assert abs(f["rho_s"] - truth.rho_s) < 2.0
+    assert f["rms_coord"] < 1.1 * noise * np.sqrt(1 - f["n_params"] / N)
+    assert len(f["rho_s_curve"]["rho_s"]) >= pl.Options().rho_s_grid
+
+
+def _failing_nested(monkeypatch, fail_all):
+    """Make the nested (no-pupil) fit fail at its starting point: the first try, or every try."""
+    real = pl._AmeSearch.refine
+    calls = []
+
+    def refine(self, x0, rho_s, bracket, lo, hi, label):
+        if not self.pupil:
+            calls.append(label)
+            if fail_all or len(calls) == 1:
+                bad = SolveResult(np.asarray(x0, float), np.inf, np.inf, np.full(0, np.nan), None, np.zeros(0), 0, 1,
+                                  False, "residuals not finite at the starting point", np.ones(len(x0), bool),
+                                  self.problem(rho_s).P, 6)
+                return bad, self.problem(rho_s), lo, hi
+        return real(self, x0, rho_s, bracket, lo, hi, label)
+
+    monkeypatch.setattr(pl._AmeSearch, "refine", refine)
+    return calls
+
+
+@pytest.fixture(scope="module")
+def small_corners():
+    truth = lm.resolve("pancam_strong@0.25")
+    return truth, synthetic_set(truth, 12, 5, noise_px=0.05, mode="near_far")[1]
+
+
+def test_nested_fit_restarts_from_the_central_fit(monkeypatch, small_corners):
+    truth, corners = small_corners
+    calls = _failing_nested(monkeypatch, fail_all=False)
+    res = calib.calibrate(corners, "ame", truth.image_size, rho_s=truth.rho_s)
+    assert len(calls) == 2 and "central" in calls[1]
+    t = res.fit["nested"]
+    assert t["available"] and np.isfinite(t["p_value"]) and res.nested is not None
+    assert res.nested.fit["rms_coord"] >= res.fit["rms_coord"]
+
+
+def test_nested_fit_failing_is_recorded_not_crashed(monkeypatch, small_corners):
+    truth, corners = small_corners
+    _failing_nested(monkeypatch, fail_all=True)
+    res = calib.calibrate(corners, "ame", truth.image_size, rho_s=truth.rho_s)
+    t = res.fit["nested"]
+    assert t["available"] is False and "starting point" in t["reason"] and "p_value" not in t
+    assert res.nested is None and "p =" not in res.fit["verdict"]
+    assert np.all(np.isfinite(res.cov))
