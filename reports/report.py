@@ -317,6 +317,13 @@ def interpret(s: dict) -> list[str]:
         else:
             out.append(f"The {k} model's rays are off by up to {r['angle_max_deg']:.3g} deg (p95 {r['angle_p95_deg']:.3g} deg); "
                        f"truth points at 1 m reproject within {r['reproj_1m_p95_px']:.3g} px (p95).")
+    for k, r in s["ray_error"].items():
+        f = r.get("field_deg")
+        if f is not None and np.isfinite(f):
+            out.append(f"Inside the calibrated field of {k} (to {f:.1f} deg zenith, where 99% of its fitted corners lie) "
+                       f"the ray error p95 is {r['angle_field_p95_deg']:.3g} deg and truth points at 1 m / 10 m "
+                       f"reproject within {r['reproj_1m_field_p95_px']:.3g} / {r['reproj_10m_field_p95_px']:.3g} px "
+                       f"(p95); beyond it the model extrapolates.")
     for k, h in s["held_out"].items():
         out.append(f"On held-out poses (intrinsics fixed, poses re-fitted) {k} reprojects with "
                    f"{h['rms_coord']:.4g} px RMS per coordinate over {h['n']} corners.")
@@ -327,6 +334,11 @@ def interpret(s: dict) -> list[str]:
             within = sum(abs(z) <= 3 for z in zs.values())
             out.append(f"{k}: {within} of {len(zs)} parameters with a reported std lie within 3 std of truth "
                        f"(largest |z| = {abs(zs[worst]):.2f}, {worst}).")
+            rs = params.get("rho_s")
+            if rs and rs.get("z") is not None and np.isfinite(rs["z"]) and abs(rs["z"]) > 3:
+                out.append(f"{k}: rho_s came back at {rs['recovered']:.1f} px (truth {rs['truth']:.1f}); b2, c2, h3 and h4 "
+                           f"are defined relative to each lens's own rho_s, so compare the curves (radial_curves.png, "
+                           f"pupil.png), not those coefficients.")
     if s["pupil"]:
         out.append(f"Pupil: {s['pupil']['verdict_text']}.")
     return out
