@@ -222,12 +222,19 @@ class _Normal:
 
 
 def solve(fun, x0, *, free=None, lower=None, upper=None, loss="linear", f_scale=1.0, group=1, n_global=None,
-          block=0, max_iter=100, ftol=1e-12, xtol=1e-12, gtol=1e-12, lam0=1e-3, atol_rms=1e-13, progress=None):
+          block=0, max_iter=100, ftol=1e-12, xtol=1e-12, gtol=1e-12, lam0=1e-3, atol_rms=1e-13, progress=None,
+          stall_chi2=1e-3, stall_window=10):
     """Minimise 0.5 * sum(loss(|r_g|^2)) over the free parameters; see the module docstring.
 
     fun(x, with_jac) -> (r, J or None). With block > 0 the parameters are n_global global ones
     followed by blocks of `block` that no residual shares (solved by Schur complement).
     Returns a SolveResult; never raises on non-convergence.
+
+    Stall test: when the cost fell by less than stall_chi2 in chi^2 units (2 dcost / sigma^2,
+    sigma^2 = 2 cost / (m - p)) over the last stall_window accepted steps, the fit is creeping
+    along a flat valley (a wrong model's optimum, e.g. a central fit of a non-central lens):
+    what is left moves the parameters by a small fraction of their standard deviation, so it
+    converged ("cost stalled"). ftol alone then ran out the iteration budget.
     """
     x = np.array(x0, dtype=np.float64, copy=True)
     n = x.size
@@ -244,6 +251,8 @@ def solve(fun, x0, *, free=None, lower=None, upper=None, loss="linear", f_scale=
     r, J, cost, w = ev
     lam = lam0
     message, converged, it = "maximum iterations reached", False, 0
+    dof = max(r.size - int(np.count_nonzero(free)), 1)
+    history = [cost]
     for it in range(1, max_iter + 1):
         N = _Normal(J, w, r, n_global, block)
         g = N.g
@@ -291,6 +300,12 @@ def solve(fun, x0, *, free=None, lower=None, upper=None, loss="linear", f_scale=
             break
         if small_step:
             converged, message = True, "relative step below xtol"
+            break
+        history.append(cost)
+        if len(history) > stall_window and cost > 0 and \
+                (history[-1 - stall_window] - cost) * dof / cost < stall_chi2:
+            converged, message = True, (f"cost stalled: reduction over {stall_window} steps below "
+                                        f"{stall_chi2:g} in chi^2 units")
             break
     ssr = float(r @ r)
     return SolveResult(x, cost, ssr, r, J, w, it, prob.n_eval, converged, message, free, n_global, block)

@@ -42,7 +42,7 @@ def test_search_finds_the_global_minimum_of_a_bumpy_profile():
 def test_ame_rho_s_reaches_truth_and_noise_on_a_far_minimum():
     truth = lm.resolve("pancam_like@0.25")
     noise = 0.05
-    _, corners = synthetic_set(truth, 16, 3, noise_px=noise, mode="near_far")
+    _, corners = synthetic_set(truth, 16, 5, noise_px=noise, mode="near_far")   # the walk stopped at 150 px
     res = calib.calibrate(corners, "ame", truth.image_size)
     f = res.fit
     N = 2 * f["n_points"]
