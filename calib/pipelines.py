@@ -332,8 +332,13 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
         grid = np.quantile(rho, np.linspace(0.3, hi_q, opts.rho_s_grid))
     start = len(grid) // 2
     full = _AmeSearch(obs, image_size, n, opts, opts.pupil, names)
+    x_alt = _inner_start(obs, image_size, order, opts, grid[start])
+    if x_alt is not None:           # its poses may see the outermost corners at a larger zenith
+        P_alt = BundleProblem(obs, None, 0).points(x_alt[10 + n:])
+        zen_alt = float(np.max(np.degrees(np.arctan2(np.hypot(P_alt[:, 0], P_alt[:, 1]), P_alt[:, 2]))))
+        work_zenith = min(WORK_ZENITH, max(work_zenith, zen_alt + 5.0))
     full.rho_edge, full.work_zenith = float(np.max(rho)), work_zenith
-    full.heuristic(grid[start], x_c)
+    _best_heuristic(full, grid[start], [x_c, x_alt], opts)
     searched = opts.rho_s is None
     if searched:
         rho_s, bracket = full.search(grid, start)
@@ -379,6 +384,52 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
                                "final_model": _ame_final(image_size, n, None if n_free_rho else rho_n)}
         fit.extra["nested_names"] = names + (("rho_s",) if n_free_rho else ())
     return fit
+
+
+def _inner_start(obs, image_size, order, opts, rho_s):
+    """A second AME start: a central fit of higher order, its polynomial reduced to `order` inside rho_s.
+
+    A central polynomial of the AME's own order has to bend to follow the hyper-hemispherical
+    region too, which can pull a0 far from the inner lens (a0 off by 20% on boards at
+    1.5-3.5 m, ablation cell d11bed812b161297) and leave AME in a poor basin. Two more
+    orders follow that region; the inner part is then what AME's polynomial describes.
+    None when that fit fails.
+    """
+    n, nh = order + 1, min(order + 2, 9) + 1
+    try:
+        hi = fit_ocam(obs, image_size, nh - 1, opts)
+    except CalibError:
+        return None
+    x = hi.res.x
+    if not np.isfinite(hi.res.cost):
+        return None
+    mh = OcamModel(image_size, x[:2], x[2:5], x[5:5 + nh], WORK_ZENITH, check=False)
+    rho = np.hypot(*mh.to_ideal(obs.uv[:, 0], obs.uv[:, 1]))
+    # AME's f at this rho_s (polynomial, plus t^3 (h3 + h4 t) beyond it) fitted to the higher-order f
+    r = np.linspace(0.0, float(np.max(rho)), 512)
+    t = np.maximum(r - rho_s, 0.0)
+    powers = np.r_[0, 2:n]                                   # a1 = 0
+    V = np.column_stack([r[:, None] ** powers, t ** 3, t ** 4])
+    c, *_ = np.linalg.lstsq(V, np.polynomial.polynomial.polyval(r, x[5:5 + nh]), rcond=None)
+    poly = np.zeros(n)
+    poly[powers] = c[:-2]
+    xa = ame_from_central(np.concatenate([x[:5], poly, x[5 + nh:]]), n, obs.n_views)
+    xa[8 + n:10 + n] = c[-2:] if opts.hh else 0.0
+    return xa
+
+def _best_heuristic(search, rho_s, starts, opts):
+    """The paper's heuristic at rho_s from each start; the lowest cost is kept (and its start)."""
+    best = None
+    for x0 in starts:
+        if x0 is None:
+            continue
+        res = search.heuristic(rho_s, x0)
+        entry = search.cache[float(rho_s)]
+        if best is None or (np.isfinite(res.cost) and res.cost < best[0][0].cost):
+            best = (entry, x0)
+    search.cache[float(rho_s)], search.x_central = best
+    _say(opts, f"ame heuristic: best of {sum(x is not None for x in starts)} starts, "
+               f"rms {np.sqrt(best[0][0].ssr / best[0][0].residuals.size):.4g} px/coord")
 
 
 def _fit_nested(nest, x_full, x_central, P, n, rho_n, searched, n_free_rho, bracket, lo, hi):

@@ -94,3 +94,14 @@ def test_nested_fit_failing_is_recorded_not_crashed(monkeypatch, small_corners):
     assert t["available"] is False and "starting point" in t["reason"] and "p_value" not in t
     assert res.nested is None and "p =" not in res.fit["verdict"]
     assert np.all(np.isfinite(res.cov))
+
+
+def test_ame_order_4_on_far_boards_reaches_the_noise():
+    seed = 1
+    # boards only at 1.5-3.5 m: the order-4 central fit underestimates the outer zenith, and a
+    # working range capped just past it kept AME from the true solution (0.127 px at 0.05 px noise)
+    truth = lm.resolve("pancam_strong@0.25")
+    noise = 0.05
+    _, corners = synthetic_set(truth, 24, seed, noise_px=noise, distance_mm=(1500.0, 3500.0))
+    f = calib.calibrate(corners, "ame", truth.image_size, order=4, rho_s=truth.rho_s, nested=False).fit
+    assert f["rms_coord"] < 1.1 * noise * np.sqrt(1 - f["n_params"] / (2 * f["n_points"]))
