@@ -42,8 +42,10 @@ def headline(s: dict, out: Path) -> str:
         if key in s:
             lines.append(f"  {key} = {s[key]:.4g}")
     for model, err in s.get("ray_error", {}).items():
-        lines.append(f"  ray error {model}: p50 {_g(err.get('angle_p50_deg'))} deg, p95 {_g(err.get('angle_p95_deg'))} "
-                     f"deg, max {_g(err.get('angle_max_deg'))} deg; 1 m reprojection p95 {_g(err.get('reproj_1m_p95_px'))} px")
+        lines.append(f"  ray error {model} in the calibrated field (to {_g(err.get('field_deg'))} deg): p50 "
+                     f"{_g(err.get('angle_field_p50_deg'))} deg, p95 {_g(err.get('angle_field_p95_deg'))} deg; 1 m / 10 m "
+                     f"reprojection p95 {_g(err.get('reproj_1m_field_p95_px'))} / {_g(err.get('reproj_10m_field_p95_px'))} px"
+                     f" (whole circle: p95 {_g(err.get('angle_p95_deg'))} deg)")
     for mode, d in s.get("detector", {}).items():
         lines.append(f"  detector {mode}: {d['detected']}/{d['visible']} corners, {_g(d['rms_coord_px'])} px RMS per coordinate")
     if s.get("pupil"):

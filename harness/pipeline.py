@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import types
 import json
 import platform
 import sys
@@ -42,6 +43,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 import lens_models as lm
 from calib.tables import write_table
@@ -260,6 +262,13 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     t1 = time.perf_counter()
     _progress(f"calibrate {judge} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
     first, train, rejected = fit_rejecting_outliers(lambda c: fit(judge, c), train, cfg.outlier_sigma)
+    t_judge = time.perf_counter() - t1
+    if len(held):       # held-out corners get the same screening, with their poses re-fitted
+        def refit_poses(c):
+            return types.SimpleNamespace(residuals=calib.fit_poses(first.lens, c)[1])
+
+        _, held, held_rejected = fit_rejecting_outliers(refit_poses, held, cfg.outlier_sigma)
+        rejected = pd.concat([rejected, held_rejected], ignore_index=True)
     if len(rejected):
         write_table(rejected, out / "corners_rejected.csv")
         _progress(f"rejected {len(rejected)} outlier corners (> {cfg.outlier_sigma:g} robust sigma under {judge})", quiet)
@@ -269,12 +278,12 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
             t1 = time.perf_counter()
             _progress(f"calibrate {model} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
         res = first if model == judge else fit(model, train)
+        timings[f"calibrate_{model}_s"] = t_judge if model == judge else time.perf_counter() - t1
         results[model], fitted[model] = out / f"{model}.toml", res
         # a fit kept despite not converging (allow_unconverged) is written, its [fit] says so
         calib.write_result(res, results[model], force=bool(cfg.calib.get(model, {}).get("allow_unconverged")))
-        timings[f"calibrate_{model}_s"] = time.perf_counter() - t1
     outliers = {"judge": judge, "sigma": cfg.outlier_sigma, "rejected": int(len(rejected)),
-                "rejected_fraction": float(len(rejected) / max(len(train) + len(rejected), 1))}
+                "rejected_fraction": float(len(rejected) / max(len(train) + len(held) + len(rejected), 1))}
     if cfg.corners in detector:      # the detector's error on the corners the fits kept
         detector[cfg.corners]["rms_coord_kept_px"] = _rms_against(train, truth)
     _progress("compare with truth and write the report", quiet)
@@ -302,8 +311,6 @@ def fit_rejecting_outliers(fit, corners, k_sigma: float, max_rounds: int = 6, mi
     their neighbours are judged again after the refit. k_sigma = 0 disables rejection.
     Returns (result, kept, rejected).
     """
-    import pandas as pd
-
     res = fit(corners)
     rejected = [corners.iloc[0:0]]
     for _ in range(max_rounds if k_sigma > 0 else 0):
