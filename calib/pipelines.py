@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 import scipy.optimize
 
-from lens_models import AmeModel, KbModel, OcamModel, PinholeModel
+from lens_models import AmeModel, KbModel, OcamModel, PinholeModel, point_zenith_deg
 
 from .checks import CalibError
 from .init_central import linear_init, search_center
@@ -335,7 +335,7 @@ def fit_ame(obs, image_size, order, opts) -> Fit:
     x_alt = _inner_start(obs, image_size, order, opts, grid[start])
     if x_alt is not None:           # its poses may see the outermost corners at a larger zenith
         P_alt = BundleProblem(obs, None, 0).points(x_alt[10 + n:])
-        zen_alt = float(np.max(np.degrees(np.arctan2(np.hypot(P_alt[:, 0], P_alt[:, 1]), P_alt[:, 2]))))
+        zen_alt = float(np.max(point_zenith_deg(P_alt)))
         work_zenith = min(WORK_ZENITH, max(work_zenith, zen_alt + 5.0))
     full.rho_edge, full.work_zenith = float(np.max(rho)), work_zenith
     _best_heuristic(full, grid[start], [x_c, x_alt], opts)

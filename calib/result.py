@@ -75,7 +75,7 @@ def residuals_frame(table: pd.DataFrame, obs: Observations, lens, r, P) -> pd.Da
     out["du"], out["dv"] = d[:, 0], d[:, 1]
     zen = lens.zenith_deg_of_pixel(obs.uv)
     rays_ok = lens.unproject(obs.uv).valid
-    zen_p = np.degrees(np.arctan2(np.hypot(P[:, 0], P[:, 1]), P[:, 2]))
+    zen_p = lm.point_zenith_deg(P)
     out["zenith_deg"] = np.where(rays_ok & np.isfinite(zen), zen, zen_p)
     return out
 
@@ -104,7 +104,7 @@ def finalize(model_name, fit, obs, table, seconds, opts, res=None, free_intr=Non
     intr = res.x[:P_intr]
     work = prob.make(intr)
     Pc = prob.points(res.x)
-    zen_obs = np.degrees(np.arctan2(np.hypot(Pc[:, 0], Pc[:, 1]), Pc[:, 2]))
+    zen_obs = lm.point_zenith_deg(Pc)
     lens = declared_lens(fit.final_model, work, intr, float(np.max(zen_obs)))
     lens.name = f"{model_name} fit"
     iterations = sum(s["iterations"] for s in fit.stages)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+import lens_models as lm
+
 from .geometry import matrix_to_rodrigues
 from .tables import POSE_COLUMNS, board_to_camera
 
@@ -100,7 +102,7 @@ def corners_for(lens, poses: pd.DataFrame, rng=None, noise_px=0.0, *, inner=(9, 
     if noise_px:
         q = q + rng.normal(0.0, noise_px, q.shape)
     tab["u"], tab["v"] = q[:, 0], q[:, 1]
-    tab["zenith_deg"] = np.degrees(np.arctan2(np.hypot(P[:, 0], P[:, 1]), P[:, 2]))
+    tab["zenith_deg"] = lm.point_zenith_deg(P)
     return tab
 
 

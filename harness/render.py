@@ -149,7 +149,7 @@ def truth_table(lens, scene: Scene, poses: pd.DataFrame) -> pd.DataFrame:
     n, N = valid.shape
     X = np.tile(scene.board.corners_board(), (n, 1))
     P, q, valid = P.reshape(-1, 3), q.reshape(-1, 2), valid.ravel()
-    geo_zen = np.degrees(np.arctan2(np.hypot(P[:, 0], P[:, 1]), P[:, 2]))
+    geo_zen = lm.point_zenith_deg(P)
     qs = np.where(valid[:, None], q, 0.0)
     ray_zen = lens.zenith_deg_of_pixel(qs)
     if hasattr(lens, "to_ideal"):

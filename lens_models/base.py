@@ -116,6 +116,12 @@ class LensModel:
         return f"<{self.model_name} {self.name!r} {self.image_size[0]}x{self.image_size[1]}: {vals}>"
 
 
+def point_zenith_deg(P) -> np.ndarray:
+    """Zenith (deg) of camera-frame points or directions (..., 3): their angle to the optical axis."""
+    P = np.asarray(P, dtype=np.float64)
+    return np.degrees(np.arctan2(np.hypot(P[..., 0], P[..., 1]), P[..., 2]))
+
+
 def newton_increasing(fun: Callable, x0, lo, hi, tol: float, max_iter: int = 80):
     """Vectorised safeguarded Newton for h(x) = 0 with h increasing on [lo, hi].
 

@@ -85,7 +85,7 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def zenith_of(direction: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arctan2(np.hypot(direction[..., 0], direction[..., 1]), direction[..., 2]))
+    return lm.point_zenith_deg(direction)
 
 
 def is_central(lens) -> bool:
