@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lens_models.poly import horner
+
 from .geometry import matrix_to_rodrigues
 
 
@@ -138,7 +140,7 @@ def linear_init(view, Xb, uv, center, order, K, sign=None) -> CentralInit | None
     R = U @ Vt                                            # nearest rotation
     tv = np.stack([M[:, 4], M[:, 5], t3], axis=1)
     # angular error between model rays and board points
-    f = np.polynomial.polynomial.polyval(rho, poly)
+    f = horner(poly, rho)
     ray = np.stack([x, y, -f], axis=1)
     P = np.einsum("nij,nj->ni", R[view], Xb) + tv[view]
     cosang = np.einsum("ni,ni->n", ray, P) / (np.linalg.norm(ray, axis=1) * np.linalg.norm(P, axis=1))

@@ -410,7 +410,7 @@ def _inner_start(obs, image_size, order, opts, rho_s):
     t = np.maximum(r - rho_s, 0.0)
     powers = np.r_[0, 2:n]                                   # a1 = 0
     V = np.column_stack([r[:, None] ** powers, t ** 3, t ** 4])
-    c, *_ = np.linalg.lstsq(V, np.polynomial.polynomial.polyval(r, x[5:5 + nh]), rcond=None)
+    c, *_ = np.linalg.lstsq(V, -mh.meridian(r)[3], rcond=None)      # f(r) of the higher-order lens
     poly = np.zeros(n)
     poly[powers] = c[:-2]
     xa = ame_from_central(np.concatenate([x[:5], poly, x[5 + nh:]]), n, obs.n_views)

@@ -47,6 +47,7 @@ import pandas as pd
 
 import lens_models as lm
 from calib.tables import write_table
+from lens_models.errors import read_text
 
 CONFIG_KEYS = {"lens", "scene", "models", "central_order", "corners", "compare_seeded", "noise_px",
                "held_out_every", "shift_scale", "outlier_sigma", "scene_overrides", "calib", "report", "seed"}
@@ -98,12 +99,11 @@ class StudyConfig:
 
 
 def load_config(path) -> StudyConfig:
-    """A study config file, or a plain scene file (then the lens is pancam_like)."""
+    """A study config file, or a plain scene file (then the lens is the scene's own)."""
     path = Path(path)
+    text = read_text(path, "config file", ConfigError)
     try:
-        d = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise
+        d = tomllib.loads(text)
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not a TOML file ({exc})") from None
     if "board" in d or "poses" in d:          # a scene file
@@ -140,8 +140,9 @@ def scene_dict(cfg: StudyConfig) -> dict:
         d = copy.deepcopy(cfg.scene)
     else:
         path = Path(cfg.scene)
+        text = read_text(path, "scene file", ConfigError)
         try:
-            d = tomllib.loads(path.read_text())
+            d = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not a TOML file ({exc})") from None
     for key, value in cfg.scene_overrides.items():
