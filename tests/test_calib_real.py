@@ -2,6 +2,7 @@
 on data nobody here made, compared with a public OCamCalib port on the same corners."""
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -68,3 +69,65 @@ def test_fisheye2_central_fit(shared):
     print(f"\nFisheye2: {corners['pose'].nunique()} views, rms {res.fit['rms_point']:.4f} px per point, "
           f"{_per_image_mean(res.residuals):.4f} mean per image")
     assert res.fit["converged"] and res.fit["rms_point"] < 0.3
+
+
+# --- Fisheye190deg: 8 views of a 7 x 6 board through a lens of about 190 degrees -------------------
+
+@pytest.fixture(scope="module")
+def fisheye190(shared):
+    paths = sorted((shared / "data" / "ocamcalib").glob("Fisheye190deg*.jpg"))
+    corners, _ = detect_images(paths, inner=(7, 6), square_mm=30.0)
+    return paths, corners, calib.calibrate(corners, "ocam", (752, 480))
+
+
+def _image_circle(paths):
+    """(centre, radius) of the image circle from the images alone: each pixel's brightest value over
+    the set, thresholded 25 grey levels above the dark outside; the first and last bright pixel of
+    every row that does not reach the image sides; a least-squares circle, trimmed at 3 sigma."""
+    top = np.max([cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths], axis=0).astype(float)
+    dark = np.median(np.concatenate([top[:20, :20].ravel(), top[-20:, -20:].ravel()]))
+    bright = top > dark + 25
+    v = np.nonzero(bright[:, 1] == bright[:, -2])[0]             # rows whose circle ends inside the image
+    v = v[bright[v].any(axis=1)]
+    first = np.argmax(bright[v], axis=1) - 0.5
+    last = bright.shape[1] - np.argmax(bright[v, ::-1], axis=1) - 0.5
+    pts = np.concatenate([np.stack([first, v], -1), np.stack([last, v], -1)]).astype(float)
+    for _ in range(3):
+        A = np.column_stack([pts, np.ones(len(pts))])
+        s = np.linalg.lstsq(A, np.sum(pts ** 2, axis=1), rcond=None)[0]
+        c = s[:2] / 2
+        r = np.sqrt(s[2] + c @ c)
+        d = np.linalg.norm(pts - c, axis=1) - r
+        pts = pts[np.abs(d) <= 3 * np.std(d) + 0.5]
+    return c, r
+
+
+def test_fisheye190_central_fit_centre_and_zenith(fisheye190):
+    """Independent truth: the image circle (centre 357.6, 243.0, radius 294 px, measured from the dark
+    outside). The fitted distortion centre lies about 1.2 px from it (1.0 with corrected corners). The boards do not reach past 90
+    degrees, as the data README says: the outermost corners lie at 233 px, 79 % of the rim radius, and
+    at 68 degrees under the fit (68.5 with corrected corners, the same at orders 4 to 7); extrapolated
+    to the rim, the fit puts it at 89 degrees (order 4) where a 190-degree lens has 95."""
+    paths, corners, res = fisheye190
+    centre, radius = _image_circle(paths)
+    lens = res.lens
+    rim = float(lens.zenith(radius))
+    zmax = float(res.residuals["zenith_deg"].max())
+    print(f"\nFisheye190deg: {corners['pose'].nunique()} views, rms {res.fit['rms_point']:.4f} px per point; "
+          f"centre ({lens.center[0]:.2f}, {lens.center[1]:.2f}) +- ({res.std['cx']:.2f}, {res.std['cy']:.2f}), "
+          f"image circle ({centre[0]:.2f}, {centre[1]:.2f}) r {radius:.1f}; outermost corner "
+          f"{zmax:.2f} deg, rim {rim:.1f} deg")
+    assert res.fit["converged"] and corners["pose"].nunique() == 8
+    assert 290 < radius < 298
+    assert np.linalg.norm(lens.center - centre) < 2.0
+    assert 67.0 < zmax < 70.0
+    assert 85.0 < rim < 100.0
+
+
+@pytest.mark.xfail(strict=True, reason="detector: at junctions where the overexposed white squares bloom "
+                   "over the black ones (the black squares do not touch), the refined corner sits on one "
+                   "black square's tip, 2-5 px from the junction, and corner 41 of Fisheye190deg8 is 12 px "
+                   "off; the same grids re-refined by local point symmetry calibrate at 0.266 px per point")
+def test_fisheye190_central_fit_rms(fisheye190):
+    _, _, res = fisheye190
+    assert res.fit["rms_point"] < 0.3
