@@ -28,8 +28,11 @@ the one given) or one whose rows jump.
 
 Subpixel refinement: cv2.cornerSubPix per corner with a window that follows the local
 spacing (a fixed fraction of the distance to the nearest grid neighbour), since the scale
-changes 4:1 inside one HH image; then a Foerstner estimate of each corner's uncertainty
-(sigma_px, per coordinate) from the same gradients.
+changes 4:1 inside one HH image; then the edge-model fit of harness.subpix (the corner's two
+board lines as curved edges with a symmetric profile, fitted to the pixels within 0.6 of a
+square), which removes cornerSubPix's bias on the acute, curved corners of the outer field and
+gives each corner's uncertainty (sigma_px, per coordinate). Where that fit fails, the
+cornerSubPix position is kept with a Foerstner estimate of its uncertainty.
 """
 from __future__ import annotations
 
@@ -47,6 +50,8 @@ from scipy import ndimage
 from calib.tables import CORNER_COLUMNS, write_table
 from lens_models import HhcalError
 
+from . import subpix
+
 HANDEDNESS = 1.0            # sign of cross(dP/di, dP/dj) in (u, v): board +z away from the camera
 SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
 CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -56,6 +61,7 @@ WIN_MIN, WIN_MAX = 2, 20    # half-window bounds, px
 MIN_COLOUR_CONTRAST = 0.05  # median |square - its neighbours| as a fraction of the image's range
 PARITY_AGREEMENT = 0.9      # fraction of squares whose colour must fit one orientation
 MIN_X_SCORE = 0.3           # below this x_junction_score a refined corner is re-started from its neighbours
+CSP_MAX_RUN = 1.0           # px: where cornerSubPix moved a start farther, the edge model tries both
 SEEDED_MAX_MOVE = 3.0       # seeded: a corner may end at most 3x the offset (+0.5 px) from its start
 MAX_PREDICTION_OFF = 0.2    # a corner farther than this x spacing from its neighbours' prediction is re-started
 EDGE_SCORE = -0.5           # below this (after the re-start) it sits on an edge: the grid is rejected
@@ -175,7 +181,7 @@ def saddle_candidates(img: np.ndarray, sigmas=(1.0, 1.6, 2.5, 4.0), rel: float =
     thr = rel * np.percentile(best[best > 0], 99.9)
     ys, xs = np.nonzero((best == ndimage.maximum_filter(best, size=5)) & (best > thr))
     pts, sc = np.stack([xs, ys], -1).astype(np.float64), scale[ys, xs]
-    q, _, _ = refine_corners(img, pts, np.maximum(np.round(1.5 * sc), 2).astype(int))
+    q, _, _, _ = refine_corners(img, pts, np.maximum(np.round(1.5 * sc), 2).astype(int))
     ok = np.isfinite(q).all(axis=1)
     q, sc = q[ok], sc[ok]
     corr, _ = x_junction_score(img, q, np.maximum(2 * sc, 2.0))
@@ -455,7 +461,7 @@ def _check_border(img, grid):
         if inside.sum() < 2:
             continue
         p, st = pts[inside], step[inside]
-        q, _, _ = refine_corners(img, p, window_sizes(st))
+        q, _, _, _ = refine_corners(img, p, window_sizes(st))
         corr, amp = x_junction_score(img, q, np.maximum(0.25 * st, 2.0))
         real = (corr > 0.5) & (amp > 0.5 * contrast)
         if real.sum() > 0.5 * len(pts):
@@ -513,8 +519,15 @@ def grid_windows(grid: np.ndarray) -> np.ndarray:
     return window_sizes(local_scale(grid).ravel(), neighbour_spacing(grid).ravel())
 
 
-def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray):
-    """cornerSubPix with one window per corner (grouped by size); returns (uv, sigma_px, moved_px)."""
+def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray, axes=None, valid=None):
+    """cornerSubPix with one window per corner (grouped by size), then, where `axes` (the local
+    board axes of each corner, from corner_axes) are given, the edge-model fit of harness.subpix
+    started from cornerSubPix's result (and also from the given start where cornerSubPix ran more
+    than CSP_MAX_RUN px away: the fit with the smaller residual wins). valid: optional (H, W) mask
+    of the pixels inside the image circle (the edge model leaves the others out).
+    Returns (uv, sigma_px, moved_px, fitted): sigma from the edge model where it fitted (fitted
+    True), else the Foerstner estimate of cornerSubPix's fit (fitted False: callers that asked
+    for the edge model drop such corners, see detect_blind)."""
     out = uv.astype(np.float32).copy()
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     h, w_img = img.shape
@@ -527,7 +540,28 @@ def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray):
         out[sel] = pts.reshape(-1, 2)
     out = out.astype(np.float64)
     sigma = foerstner_sigma(img, out, half_win)
-    return out, sigma, np.linalg.norm(out - uv, axis=-1)
+    fitted = np.zeros(len(uv), bool)
+    if axes is not None and inside.any():
+        sel = np.nonzero(inside & np.isfinite(out).all(-1))[0]
+        fit, sig, ok, info = subpix.refine_edge_model(img, out[sel], *_take(axes, sel), valid=valid)
+        # where cornerSubPix ran far from the start, the start is tried too (the better fit wins)
+        far = np.nonzero(np.linalg.norm(out[sel] - uv[sel], axis=-1) > CSP_MAX_RUN)[0]
+        if len(far):
+            f2, s2, ok2, info2 = subpix.refine_edge_model(img, uv[sel[far]], *_take(axes, sel[far]), valid=valid)
+            take = ok2 & (~ok[far] | (info2["rms"] < info["rms"][far]))
+            fit[far[take]], sig[far[take]], ok[far[take]] = f2[take], s2[take], True
+        out[sel[ok]], sigma[sel[ok]], fitted[sel[ok]] = fit[ok], sig[ok], True
+    return out, sigma, np.linalg.norm(out - uv, axis=-1), fitted
+
+
+def corner_axes(grid: np.ndarray):
+    """subpix.grid_axes of a (ny, nx, 2) grid, flattened to per-corner arrays in id order."""
+    e_i, e_j, k_i, k_j = subpix.grid_axes(grid)
+    return e_i.reshape(-1, 2), e_j.reshape(-1, 2), k_i.ravel(), k_j.ravel()
+
+
+def _take(axes, sel):
+    return tuple(a[sel] for a in axes)
 
 
 def foerstner_sigma(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray) -> np.ndarray:
@@ -596,8 +630,9 @@ def _empty(board, reason, detector=""):
     return ImageResult(np.full((board.n, 2), np.nan), np.full(board.n, np.nan), detector, reason)
 
 
-def detect_blind(img: np.ndarray, board: Board) -> ImageResult:
-    """Find, orient, check and refine the whole board with no prior knowledge."""
+def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
+    """Find, orient, check and refine the whole board with no prior knowledge of the corners
+    (valid: optional mask of the pixels inside the image circle, for the subpixel fit)."""
     grid, name = find_grid(to_uint8(img), board)
     if grid is None:
         return _empty(board, f"no board of {board.nx} x {board.ny} inner corners found (tried {name})")
@@ -606,8 +641,8 @@ def detect_blind(img: np.ndarray, board: Board) -> ImageResult:
         check_rows(grid)
     except ImageError as exc:
         return _empty(board, str(exc), name)
-    uv, sigma = refine_grid(img, grid)
-    uv, sigma = _repair_edge_points(img, uv.reshape(grid.shape), sigma)
+    uv, sigma, fitted = refine_grid(img, grid, valid)
+    uv, sigma, fitted = _repair_edge_points(img, uv.reshape(grid.shape), sigma, fitted, valid)
     try:                                   # the refined grid must still be a clean board
         refined = uv.reshape(grid.shape)
         if not np.all(grid_handedness(refined) == HANDEDNESS):
@@ -619,7 +654,13 @@ def detect_blind(img: np.ndarray, board: Board) -> ImageResult:
                              f"{bad[0]}): partial or ambiguous detection")
     except ImageError as exc:
         return _empty(board, str(exc), name)
-    return ImageResult(uv, sigma, f"{name}+subpix", "", "" if note == "parity" else note)
+    notes = [] if note == "parity" else [note]
+    if not fitted.all():                   # not a clean X junction (cut square, glare): no position to trust
+        uv[~fitted], sigma[~fitted] = np.nan, np.nan
+        notes.append(f"{int((~fitted).sum())} corners dropped: the edge model did not fit them")
+    if not fitted.any():
+        return _empty(board, "no corner could be fitted by the edge model", name)
+    return ImageResult(uv, sigma, f"{name}+subpix", "", "; ".join(notes))
 
 
 def _is_x_junction(img, grid, threshold=None):
@@ -644,7 +685,7 @@ def predict_from_neighbours(grid: np.ndarray) -> np.ndarray:
     return 0.5 * (preds[0] + preds[1])
 
 
-def _repair_edge_points(img, grid, sigma):
+def _repair_edge_points(img, grid, sigma, fitted, valid=None):
     """cornerSubPix stays put on a straight edge or inside a square when the finder's start was off
     the corner: such points (not X junctions, or far from where their neighbours put them) are
     re-started from their neighbours' prediction and refined again; the better X junction is kept."""
@@ -652,38 +693,42 @@ def _repair_edge_points(img, grid, sigma):
     off = np.linalg.norm(grid.reshape(-1, 2) - start, axis=-1) > MAX_PREDICTION_OFF * neighbour_spacing(grid).ravel()
     bad = ~_is_x_junction(img, grid) | off.reshape(grid.shape[:2])
     if not bad.any():
-        return grid.reshape(-1, 2), sigma
+        return grid.reshape(-1, 2), sigma, fitted
     win = grid_windows(grid)
     sel = bad.ravel()
-    new, sig, _ = refine_corners(img, start[sel], win[sel])
+    new, sig, _, fit_new = refine_corners(img, start[sel], win[sel], _take(corner_axes(grid), sel), valid)
     uv = grid.reshape(-1, 2).copy()
     radius = np.maximum(0.3 * local_scale(grid).ravel()[sel], 1.5)
     ok = np.isfinite(new).all(axis=1)
     better = ok & (x_junction_score(img, np.where(ok[:, None], new, 0.0), radius)[0]
                    > x_junction_score(img, uv[sel], radius)[0])      # keep the re-start only if it helps
     idx = np.nonzero(sel)[0][better]
-    sigma = sigma.copy()
-    uv[idx], sigma[idx] = new[better], sig[better]
-    return uv, sigma
+    sigma, fitted = sigma.copy(), fitted.copy()
+    uv[idx], sigma[idx], fitted[idx] = new[better], sig[better], fit_new[better]
+    return uv, sigma, fitted
 
 
-def refine_grid(img: np.ndarray, grid: np.ndarray):
-    """Refine a (ny, nx, 2) grid (NaN where absent) with windows from its local spacing."""
+def refine_grid(img: np.ndarray, grid: np.ndarray, valid=None):
+    """Refine a (ny, nx, 2) grid (NaN where absent) with windows from its local spacing:
+    (uv, sigma, fitted) as refine_corners."""
     uv = grid.reshape(-1, 2)
     have = np.isfinite(uv).all(axis=1)
     out = np.full_like(uv, np.nan, dtype=np.float64)
     sigma = np.full(len(uv), np.nan)
+    fitted = np.zeros(len(uv), bool)
     if have.any():
         win = grid_windows(grid)[have]
-        out[have], sigma[have], _ = refine_corners(img, uv[have], win)
-    return out, sigma
+        out[have], sigma[have], _, fitted[have] = refine_corners(img, uv[have], win,
+                                                                 _take(corner_axes(grid), have), valid)
+    return out, sigma, fitted
 
 
 def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: np.ndarray,
-                  max_move: float = np.inf) -> ImageResult:
+                  max_move: float = np.inf, valid=None) -> ImageResult:
     """Refine given start positions; windows from the spacing of the seed grid (NaN: not visible).
     A corner that moves more than max_move px from its start has run off (e.g. at the edge of the
-    image circle) and is dropped: the report's detection rate counts it as missed."""
+    image circle) and is dropped, as is one the edge model could not fit: the report's detection
+    rate counts them as missed."""
     grid = np.asarray(seed_uv, float).reshape(board.ny, board.nx, 2)
     spacing = local_scale(grid).ravel()
     start = np.asarray(start_uv, float)
@@ -692,10 +737,13 @@ def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: 
         return _empty(board, "no visible corner to refine", "seeded")
     uv = np.full((board.n, 2), np.nan)
     sigma = np.full(board.n, np.nan)
-    uv[have], sigma[have], _ = refine_corners(img, start[have], grid_windows(grid)[have])
+    fitted = np.zeros(board.n, bool)
+    uv[have], sigma[have], _, fitted[have] = refine_corners(img, start[have], grid_windows(grid)[have],
+                                                            _take(corner_axes(grid), have), valid)
     inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= img.shape[1] - 1) & (uv[:, 1] <= img.shape[0] - 1)
     ran_off = ~(np.linalg.norm(uv - start, axis=-1) <= max_move)
-    uv[~inside | ran_off], sigma[~inside | ran_off] = np.nan, np.nan
+    drop = ~inside | ran_off | ~fitted
+    uv[drop], sigma[drop] = np.nan, np.nan
     return ImageResult(uv, sigma, "seeded+subpix")
 
 
@@ -751,24 +799,36 @@ def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=Tr
 
     seeded: start from the truth plus an offset of seed_offset_px in a random direction (seeded,
     deterministic), refine; corners that are not visible in the truth are not refined, corners that
-    end farther than 3 x seed_offset_px + 0.5 px from their start are dropped (run off)."""
+    end farther than 3 x seed_offset_px + 0.5 px from their start are dropped (run off).
+    Both modes leave the pixels outside the lens's image circle (image_circle_mask) out of the
+    subpixel fit: they are not image. That is camera knowledge, not knowledge of the corners."""
     if mode not in ("blind", "seeded"):
         raise DetectError(f"mode must be blind or seeded, not {mode!r}")
     ds = _load_dataset(directory)
     board = _scene_board(ds.scene)
+    valid = image_circle_mask(ds.lens)
     paths = list(ds.image_paths)
     poses = [int(k) for k in ds.poses["pose"]]
     if mode == "blind":
-        per_image = lambda i, img: detect_blind(img, board)  # noqa: E731
+        per_image = lambda i, img: detect_blind(img, board, valid)  # noqa: E731
     else:
         seeds = _seed_positions(ds.truth, board, poses, seed_offset_px, seed)
         max_move = SEEDED_MAX_MOVE * seed_offset_px + 0.5
-        per_image = lambda i, img: detect_seeded(img, board, *seeds[i], max_move=max_move)  # noqa: E731
+        per_image = lambda i, img: detect_seeded(img, board, *seeds[i], max_move=max_move, valid=valid)  # noqa: E731
     corners, report = _run_images(paths, board, per_image, quiet)
     index = np.asarray(poses)
     corners["pose"] = index[corners["pose"].to_numpy(dtype=int)]
     report["pose"] = index[report["pose"].to_numpy(dtype=int)]
     return corners, report
+
+
+def image_circle_mask(lens) -> np.ndarray:
+    """(H, W) bool: pixels whose whole area lies where the lens has rays (unproject valid at the
+    pixel centre and its 8 neighbours, so that pixels cut by the rim are left out too)."""
+    w, h = (int(x) for x in lens.image_size)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    ok = np.asarray(lens.unproject(np.stack([u.ravel(), v.ravel()], -1)).valid).reshape(h, w)
+    return ndimage.binary_erosion(ok, np.ones((3, 3), bool), border_value=1)
 
 
 def _load_dataset(directory):

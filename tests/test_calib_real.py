@@ -124,10 +124,10 @@ def test_fisheye190_central_fit_centre_and_zenith(fisheye190):
     assert 85.0 < rim < 100.0
 
 
-@pytest.mark.xfail(strict=True, reason="detector: at junctions where the overexposed white squares bloom "
-                   "over the black ones (the black squares do not touch), the refined corner sits on one "
-                   "black square's tip, 2-5 px from the junction, and corner 41 of Fisheye190deg8 is 12 px "
-                   "off; the same grids re-refined by local point symmetry calibrate at 0.266 px per point")
+@pytest.mark.xfail(strict=True, reason="detector: 0.35 px per point with the edge model (its bloom term keeps "
+                   "corners at the centre of symmetry where overexposed white squares spill over the black "
+                   "ones, and corners it cannot fit, e.g. on squares cut by the paper edge, are dropped: "
+                   "1.08 px before); the same grids re-refined by local point symmetry gave 0.266")
 def test_fisheye190_central_fit_rms(fisheye190):
     _, _, res = fisheye190
     assert res.fit["rms_point"] < 0.3

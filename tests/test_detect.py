@@ -4,8 +4,9 @@ The rendered check uses harness.render on a scene of this file: pancam_like at 1
 (image_scale 0.5), 16 spp, 8 boards whose centres lie within 115 degrees, every board wholly
 inside the image circle (asserted: the detector rejects partial boards by design), corners to
 about 124 degrees. What holds today is asserted hard; the issue's RMS target to 120 degrees is
-not reached yet (measured about 0.08 px at 100-110 and 0.10 at 110-120 degrees, against
-0.04-0.05 near the axis) and is an xfail(strict) test, so it turns red the day it passes.
+reached with the edge-model refinement (harness.subpix); its ratio target (no bin above 1.5x the
+near-axis bin) is not (about 1.8x at 110-120 degrees) and is an xfail(strict) test, so it turns
+red the day it passes.
 """
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def test_real_images_board_found(real, prefix):
     (nx, ny), n, need = REAL_SETS[prefix]
     _, corners, report = real[prefix]
     assert report["ok"].sum() >= need, report[~report["ok"]][["path", "reason"]].to_string()
-    assert (report.loc[report["ok"], "n_corners"] == nx * ny).all()
+    # a corner the edge model cannot fit (a square cut by the paper's edge) is dropped, no more
+    assert (report.loc[report["ok"], "n_corners"] >= nx * ny - 2).all(), report.to_string()
     assert set(corners["corner"]) == set(range(nx * ny))
 
 
@@ -64,18 +66,24 @@ def test_real_images_ids_follow_the_board_frame(real, prefix):
     (nx, ny), _, _ = REAL_SETS[prefix]
     paths, corners, report = real[prefix]
     for pose, g in corners.groupby("pose"):
-        grid = g.sort_values("corner")[["u", "v"]].to_numpy().reshape(ny, nx, 2)
+        grid = np.full((ny * nx, 2), np.nan)
+        grid[g["corner"].to_numpy()] = g[["u", "v"]].to_numpy()
+        grid = grid.reshape(ny, nx, 2)
         di, dj = grid[:-1, 1:] - grid[:-1, :-1], grid[1:, :-1] - grid[:-1, :-1]
-        assert np.all(di[..., 0] * dj[..., 1] - di[..., 1] * dj[..., 0] > 0), f"{paths[pose].name}: mirrored ids"
+        cross = di[..., 0] * dj[..., 1] - di[..., 1] * dj[..., 0]
+        assert np.all(cross[np.isfinite(cross)] > 0), f"{paths[pose].name}: mirrored ids"
         img = D.read_image(paths[pose])
         centres = 0.25 * (grid[:-1, :-1] + grid[:-1, 1:] + grid[1:, :-1] + grid[1:, 1:])
-        val = np.array([[cv2.getRectSubPix(img, (3, 3), tuple(map(float, c))).mean() for c in row] for row in centres])
+        val = np.array([[cv2.getRectSubPix(img, (3, 3), tuple(map(float, c))).mean() if np.isfinite(c).all()
+                         else np.nan for c in row] for row in centres])
         b, a = np.mgrid[1:ny, 1:nx]
         dark = (a + b) % 2 == 0
         right = np.zeros_like(dark)                  # compare each square with its right-hand neighbour
         right[:, :-1] = np.where(dark[:, :-1], val[:, :-1] < val[:, 1:], val[:, :-1] > val[:, 1:])
         down = np.where(dark[:-1], val[:-1] < val[1:], val[:-1] > val[1:])
-        agree = (right[:, :-1].sum() + down.sum()) / (right[:, :-1].size + down.size)
+        have_r = np.isfinite(val[:, :-1]) & np.isfinite(val[:, 1:])
+        have_d = np.isfinite(val[:-1]) & np.isfinite(val[1:])
+        agree = (right[:, :-1][have_r].sum() + down[have_d].sum()) / (have_r.sum() + have_d.sum())
         assert agree >= 0.9, f"{paths[pose].name}: square colours fit the ids for only {agree:.0%}"
 
 
@@ -217,13 +225,14 @@ def test_blind_accuracy_to_100_degrees(rendered):
 
 def test_seeded_accuracy_to_120_degrees(rendered):
     """Seeded from 0.5 px offsets (the refinement alone): all visible corners kept, RMS per
-    coordinate <= 0.11 px in every bin to 120 degrees (measured 0.04-0.05 near the axis,
-    0.08 at 100-110 and 0.10 at 110-120 degrees)."""
+    coordinate <= 0.05 px in every bin to 120 degrees (measured with the edge model 0.015-0.02
+    near the axis, 0.025 at 100-110 and 0.03 at 110-120 degrees; cornerSubPix alone: 0.04-0.05,
+    0.08 and 0.10)."""
     ds, _, _, seeded = rendered
     zr = zenith_report(seeded, ds.truth)
     upto = zr[zr["zenith_hi"] <= 120]
     assert (upto["rate"] == 1.0).all(), upto.to_string()
-    assert (upto["rms_coord"] <= 0.11).all(), upto.to_string()
+    assert (upto["rms_coord"] <= 0.05).all(), upto.to_string()
 
 
 def test_uncertainty_orders_the_errors(rendered):
@@ -236,12 +245,22 @@ def test_uncertainty_orders_the_errors(rendered):
     assert err[m["sigma_px"] >= hi].median() > err[m["sigma_px"] <= lo].median()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 RMS target not reached at 1024 px / 16 spp: about 0.08 px "
-                   "at 100-110 and 0.10 at 110-120 degrees (near axis 0.04-0.05)")
 def test_issue_target_blind_rms_to_120_degrees(rendered):
+    """The issue's absolute target: blind RMS per coordinate <= 0.08 px in every bin to 120 degrees
+    (measured with the edge model: 0.015-0.022 px to 100 degrees, 0.026 at 100-110, 0.035 at
+    110-120; cornerSubPix alone gave 0.082 and 0.098 there)."""
+    ds, blind, _, _ = rendered
+    zr = zenith_report(blind, ds.truth)
+    upto = zr[zr["zenith_hi"] <= 120]
+    assert (upto["rms_coord"] <= 0.08).all(), upto.to_string()
+
+
+@pytest.mark.xfail(strict=True, reason="issue 4 ratio target not reached at 1024 px / 16 spp: the edge model "
+                   "brought every bin to the noise of its pixels, and the compressed outer field has fewer of "
+                   "them: 110-120 deg is about 1.8x the near-axis bin (0.035 vs 0.019 px)")
+def test_issue_target_blind_rms_ratio_to_120_degrees(rendered):
     ds, blind, _, _ = rendered
     zr = zenith_report(blind, ds.truth)
     upto = zr[zr["zenith_hi"] <= 120]
     ref = zr[zr["visible"] >= 20]["rms_coord"].iloc[0]
-    assert (upto["rms_coord"] <= 0.08).all()
     assert (upto["rms_coord"] <= 1.5 * ref).all()

@@ -147,56 +147,57 @@ def local_spacing(uv):
     return out
 
 
-def refine_from_truth(img, truth_pose, board, rng, frac=0.3, max_win=10):
-    """cornerSubPix from truth + U(-0.5, 0.5) px, window = frac * local spacing (2..max_win)."""
-    import cv2
+def refine_from_truth(img, truth_pose, board, lens, rng):
+    """The project's seeded refinement (harness.detect: cornerSubPix, then the edge model) from
+    truth + U(-0.5, 0.5) px per coordinate, windows from the truth grid's local spacing."""
+    from harness import detect as D
 
     nx, ny = board.inner
-    uv = truth_pose[["u", "v"]].to_numpy().reshape(ny, nx, 2)
+    uv = truth_pose[["u", "v"]].to_numpy()
     vis = truth_pose["visible"].to_numpy() == 1
-    win = np.clip(np.floor(frac * local_spacing(uv).ravel()), 2, max_win).astype(int)[vis]
-    start = uv.reshape(-1, 2)[vis] + rng.uniform(-0.5, 0.5, (vis.sum(), 2))
-    out = np.empty_like(start)
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
-    for w in np.unique(win):
-        m = win == w
-        c = start[m].astype(np.float32).reshape(-1, 1, 2)
-        out[m] = cv2.cornerSubPix(img, c, (int(w), int(w)), (-1, -1), crit).reshape(-1, 2)
-    return out, win
+    seed = np.where(vis[:, None], uv, np.nan)
+    start = seed + rng.uniform(-0.5, 0.5, uv.shape)
+    res = D.detect_seeded(img, D.Board(nx, ny, board.square_mm), seed, start,
+                          valid=D.image_circle_mask(lens))
+    return res.uv[vis]
+
+
+RIM_PX = 3.0
 
 
 def test_corner_geometry_matches_truth_in_every_zenith_bin(tmp_path, rng):
-    """Seeded cornerSubPix lands within 0.15 px of truth for >= 95% of corners per 20-deg bin,
-    and the median error per bin stays below 0.1 px (a half-pixel or pupil-sign error gives
-    0.5-1 px).
+    """The issue's check: at 16 spp, refinement seeded from truth + random 0.5 px offsets lands
+    within 0.15 px of truth for >= 95% of the visible corners in every 20-degree zenith bin, the
+    hyper-hemispherical ones included, and the median error per bin stays below 0.05 px (a
+    half-pixel, orientation or pupil-sign error gives 0.5-1 px).
 
-    1024 px at 64 spp: at 16 spp anti-aliasing noise alone pushes the hyper-hemispherical bins
-    to 80-90%. Corners whose window would reach past the image circle are left out: there the
-    window sees the circle's edge, not the corner. Measured on this scene with other seeds
-    (11, 13, 17, 19) the bins beyond 100 deg reach only 79-100%: the misses are the same at
-    256 spp, so they are cornerSubPix's bias on acute, curved HH corners (the image itself is
-    checked exactly by test_numpy_reference_agrees_pixel_by_pixel), not rendering noise.
+    Measured (1024 px, this scene and seed): 100% in every bin. Plain cornerSubPix reaches only
+    0.77-0.85 in the bins beyond 100 deg, from its bias on acute, curved corners (it kept the same
+    errors at 256 spp); the edge model of harness.subpix removes it. Pixels outside the image
+    circle are left out of the fit (detect.image_circle_mask); only corners within RIM_PX of the
+    circle's edge are not judged (under 2% of them): there the rim cuts the junction itself, the
+    edge model does not fit and the corner is dropped.
     """
-    sc = scene_variant(render__image_scale=0.5, render__spp=64)
+    sc = scene_variant(render__image_scale=0.5, render__spp=16)
     ds = load_dataset(hr.render_dataset(None, sc, tmp_path / "geo", progress=False))
     rows = []
     for k, path in enumerate(ds.image_paths):
         tp = ds.truth[ds.truth["pose"] == k]
-        got, win = refine_from_truth(read_image(path), tp, sc.board, rng)
+        got = refine_from_truth(read_image(path), tp, sc.board, ds.lens, rng)
         g = tp[tp["visible"] == 1]
         err = np.linalg.norm(got - g[["u", "v"]].to_numpy(), axis=1)
-        edge = ds.lens.rho_max - g["rho_px"].to_numpy()
-        rows.append(pd.DataFrame({"zen": g["zenith_deg"], "err": err, "keep": edge > np.sqrt(2) * (win + 1)}))
+        rows.append(pd.DataFrame({"zen": g["zenith_deg"], "err": np.where(np.isfinite(err), err, np.inf),
+                                  "rim": ds.lens.rho_max - g["rho_px"].to_numpy()}))
     r = pd.concat(rows)
-    assert r["keep"].mean() > 0.95
-    r = r[r["keep"]]
+    assert (r["rim"] <= RIM_PX).mean() < 0.02
+    r = r[r["rim"] > RIM_PX]
     r["bin"] = (r["zen"] // 20 * 20).astype(int)
     frac = r.groupby("bin")["err"].apply(lambda e: np.mean(e < 0.15))
     median = r.groupby("bin")["err"].median()
     count = r.groupby("bin").size()
     assert set(frac.index) >= {0, 20, 40, 60, 80, 100, 120}, f"bins covered: {sorted(frac.index)}"
     assert count.loc[[80, 100, 120]].min() >= 20, "too few hyper-hemispherical corners to judge"
-    assert (median < 0.1).all(), f"median error per bin: {median.round(3).to_dict()}"
+    assert (median < 0.05).all(), f"median error per bin: {median.round(3).to_dict()}"
     assert (frac >= 0.95).all(), f"fraction within 0.15 px per bin: {frac.round(3).to_dict()}"
 
 

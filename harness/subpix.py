@@ -1,0 +1,305 @@
+"""Edge-model subpixel refinement of chessboard corners (issue 3 and 4).
+
+cornerSubPix finds the point where the image gradients of a window are orthogonal to their
+offsets from it: exact for straight edges, biased where the board's lines are imaged as curves
+and the corner is acute, which is what a hyper-hemispherical lens does to a board in its outer
+field (measured: the same corners keep the same 0.1-0.3 px error at 256 spp). Here each corner
+is instead fitted with a model of the image around it:
+
+    I(x) = m + g . (x - x0) + a * B(x),   B = Phi(p1) Phi(q2) + Phi(q1) Phi(p2)
+    p_k = (d_k - delta) / sigma,  q_k = (-d_k - delta) / sigma,
+    d_k(x) = n_k . r + kappa_k / 2 * |r|^2,   r = x - c
+
+two edges through the corner c, each a circle through c with normal n_k = (cos phi_k, sin phi_k)
+there and curvature kappa_k (the board's two lines through the corner, curved by the lens; d_k
+is their signed distance to first order, and exactly zero on the circle), a
+symmetric edge profile of width sigma (pixel area, optics, blur), the contrast a of the squares,
+a linear shading term g (vignetting, light fall-off) about the patch's centre pixel x0, and a
+bloom delta: B is the indicator of one pair of opposite quadrants, each shrunk by delta px along
+both edge normals, so that an overexposed image whose white squares spill over the black ones
+(the black squares then no longer touch: real Fisheye190deg images) keeps its corner at the
+centre of symmetry instead of on one square's tip; delta = 0 is the plain X junction, B = (1 -
+E1 E2) / 2 with E_k = erf(d_k / (sqrt 2 sigma)). Phi is the normal CDF.
+The binary pattern's image is fully determined by its edges, so the model needs no lens and
+no local scale: only the lines. The fit uses the pixels whose board coordinates (from the
+local grid: one square along each board axis) lie within WINDOW_SQUARES of the corner, so
+no other line of the board enters it (a window kept EDGE_MARGIN edge widths from the next lines),
+capped at MAX_RADIUS px, and centred on the fitted corner (refitted until it moves less than
+RECENTRE_PX: a window centred elsewhere would weigh the two sides of the corner unequally).
+
+All corners are solved together by a batched Levenberg-Marquardt on the 12 parameters (analytic
+Jacobian, checked against finite differences in tests/test_detect.py). The corner's standard
+deviation comes from the fit: the sandwich H^-1 (sum_m r_m^2 J_m^T J_m) H^-1, H = J^T J, since
+the noise of a render sits on the edge pixels only.
+A fit that fails (singular, not converged, edge width or contrast implausible, moved away from
+its start) keeps the start position and says so in `ok`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.special import ndtr
+
+WINDOW_SQUARES = 0.75     # pixels within this many squares of the corner along each board axis
+MAX_RADIUS = 30           # ... and within this many px
+EDGE_MARGIN = 3.0         # the window keeps this many edge widths (sigma) away from the next lines
+MIN_RADIUS = 2
+MIN_WINDOW_SQUARES = 0.35
+MAX_PASSES = 4            # fits per corner: the window is centred again on the fitted corner
+RECENTRE_PX = 0.02        # ... while the fit moves farther than this from the window's centre
+MAX_ITER = 60
+MAX_MOVE = 1.5            # px from the start, or MAX_MOVE_CELL of the cell height if more: farther, it ran off
+MAX_MOVE_CELL = 0.25
+SIGMA_RANGE = (0.05, 6.0)  # px: plausible edge-profile widths
+P = 12                    # cx, cy, phi1, kappa1, phi2, kappa2, sigma, m, gx, gy, a, delta
+_INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
+MAX_BLOOM = 0.45          # |delta| as a fraction of the cell height: beyond, it is not a corner
+MIN_CONTRAST_RMS = 3.0    # the squares' contrast must exceed this many residual rms: else no corner was fitted
+
+
+def grid_axes(grid: np.ndarray):
+    """Per corner of a (ny, nx, 2) grid (NaN where absent): the image vectors of one square along
+    the board's i and j axes and the curvature of the two grid lines through the corner.
+
+    Each vector has the direction of the central difference (one-sided at the ends or next to a
+    missing neighbour) and the length of the shorter one-sided step: where the scale changes fast
+    (the outer field), the window it defines must not reach the nearer neighbouring line. The
+    curvature is that of the circle through the corner and its two neighbours along the line (0
+    where one is missing), signed as in the model (d = n.r + kappa/2 (t.r)^2 = 0 on the line,
+    n = perp(e)). Returns (e_i, e_j, kappa_i, kappa_j): kappa_i belongs to the line along i."""
+    vecs, kaps = [], []
+    for axis in (1, 0):                          # i runs along axis 1 of the grid, j along axis 0
+        g = np.moveaxis(grid, axis, 0)
+        fwd = np.full_like(g, np.nan)
+        bwd = np.full_like(g, np.nan)
+        fwd[:-1] = g[1:] - g[:-1]
+        bwd[1:] = g[1:] - g[:-1]
+        both = np.isfinite(fwd).all(-1) & np.isfinite(bwd).all(-1)
+        cen = np.where(both[..., None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
+        lf, lb = np.linalg.norm(fwd, axis=-1), np.linalg.norm(bwd, axis=-1)
+        length = np.fmin(lf, lb)                 # fmin: the one that exists
+        e = cen / np.linalg.norm(cen, axis=-1, keepdims=True) * length[..., None]
+        n = np.stack([-cen[..., 1], cen[..., 0]], -1) / np.linalg.norm(cen, axis=-1, keepdims=True)
+        cross = bwd[..., 0] * fwd[..., 1] - bwd[..., 1] * fwd[..., 0]
+        k = 2 * np.abs(cross) / (lf * lb * np.linalg.norm(fwd + bwd, axis=-1))
+        k = -np.sign((n * (fwd - bwd)).sum(-1)) * k
+        vecs.append(np.moveaxis(e, 0, axis))
+        kaps.append(np.moveaxis(np.where(both, k, 0.0), 0, axis))
+    return vecs[0], vecs[1], np.nan_to_num(kaps[0]), np.nan_to_num(kaps[1])
+
+
+def _model(p, ox, oy, x0, with_jac):
+    """Model values (n, M) at pixel offsets (ox, oy) (n, M) from x0 (n, 2); Jacobian (n, M, P).
+
+    B = Phi(p1) Phi(q2) + Phi(q1) Phi(p2), p_k = (d_k - delta) / sigma, q_k = (-d_k - delta) / sigma:
+    the indicator of one pair of opposite quadrants, each shrunk by delta along both edge normals
+    (delta = 0: B = (1 - E1 E2) / 2 with E_k = erf(d_k / (sqrt 2 sigma))); I = m + g.o + a B."""
+    cx, cy = p[:, 0:1] - x0[:, 0:1], p[:, 1:2] - x0[:, 1:2]
+    rx, ry = ox - cx, oy - cy
+    sig, dl = p[:, 6:7], p[:, 11:12]
+    parts = []
+    for phi, kap in ((p[:, 2:3], p[:, 3:4]), (p[:, 4:5], p[:, 5:6])):
+        cs, sn = np.cos(phi), np.sin(phi)
+        a_ = cs * rx + sn * ry                   # n . r
+        b_ = -sn * rx + cs * ry                  # t . r
+        rr = a_ ** 2 + b_ ** 2
+        d = a_ + 0.5 * kap * rr                  # = 0 on the circle through c with normal n, curvature kap
+        pp, qq = (d - dl) / sig, (-d - dl) / sig
+        parts.append((cs, sn, a_, b_, rr, d, kap, pp, qq, ndtr(pp), ndtr(qq)))
+    (*_u1, p1, q1, P1, Q1), (*_u2, p2, q2, P2, Q2) = parts
+    B = P1 * Q2 + Q1 * P2
+    amp = p[:, 10:11]
+    f = p[:, 7:8] + p[:, 8:9] * ox + p[:, 9:10] * oy + amp * B
+    if not with_jac:
+        return f, None
+    g1p, g1q, g2p, g2q = (np.exp(-0.5 * x ** 2) * _INV_SQRT2PI for x in (p1, q1, p2, q2))
+    dB_dd = [(g1p * Q2 - g1q * P2) / sig, (-P1 * g2q + Q1 * g2p) / sig]
+    J = np.empty(f.shape + (P,))
+    J[..., 0] = 0.0
+    J[..., 1] = 0.0
+    for k, (cs, sn, a_, b_, rr, d, kap, *_rest) in enumerate(parts):
+        w = amp * dB_dd[k]                       # dI/dd_k
+        J[..., 0] += w * -(cs + kap * rx)        # dd/dc = -(n + kappa r)
+        J[..., 1] += w * -(sn + kap * ry)
+        J[..., 2 + 2 * k] = w * b_               # dd/dphi = t . r (|r| does not turn)
+        J[..., 3 + 2 * k] = w * 0.5 * rr
+    J[..., 6] = -amp * (g1p * p1 * Q2 + P1 * g2q * q2 + g1q * q1 * P2 + Q1 * g2p * p2) / sig
+    J[..., 7] = 1.0
+    J[..., 8] = ox
+    J[..., 9] = oy
+    J[..., 10] = B
+    J[..., 11] = -amp * (g1p * Q2 + P1 * g2q + g1q * P2 + Q1 * g2p) / sig
+    return f, J
+
+
+def _patches(img, c0, e_i, e_j, radius, ws, valid=None):
+    """Pixel offsets, values and masks of each corner's window (padded to a common size)."""
+    n = len(c0)
+    R = int(radius.max())
+    off = np.arange(-R, R + 1)
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    ox = np.broadcast_to(ox.ravel(), (n, ox.size)).astype(np.float64)
+    oy = np.broadcast_to(oy.ravel(), (n, oy.size)).astype(np.float64)
+    x0 = np.round(c0)
+    px = (x0[:, 0:1] + ox).astype(int)
+    py = (x0[:, 1:2] + oy).astype(int)
+    h, w = img.shape
+    inside = (px >= 0) & (py >= 0) & (px < w) & (py < h)
+    vals = img[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)].astype(np.float64)
+    if valid is not None:
+        inside &= valid[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)]
+    # board coordinates of each pixel from the local affine map [e_i e_j]
+    A = np.stack([e_i, e_j], -1)                                   # (n, 2, 2): columns e_i, e_j
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    good = np.isfinite(det) & (np.abs(det) > 1e-9)
+    Ainv = np.linalg.inv(np.where(good[:, None, None], A, np.eye(2)))
+    rx = ox - (c0[:, 0:1] - x0[:, 0:1])
+    ry = oy - (c0[:, 1:2] - x0[:, 1:2])
+    s = Ainv[:, 0, 0:1] * rx + Ainv[:, 0, 1:2] * ry
+    t = Ainv[:, 1, 0:1] * rx + Ainv[:, 1, 1:2] * ry
+    mask = (inside & (np.abs(s) <= ws[:, None]) & (np.abs(t) <= ws[:, None])
+            & (np.maximum(np.abs(rx), np.abs(ry)) <= radius[:, None]) & good[:, None])
+    mask = mask.astype(np.float64)
+    return ox, oy, x0, vals, mask
+
+
+def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray,
+                      kappa_i=None, kappa_j=None, valid=None, chunk: int = 256):
+    """Fit the two-curved-edge model to each corner. uv (n, 2) start positions, e_i / e_j (n, 2)
+    image vectors of one square along the board axes at each corner, kappa_* initial curvatures
+    of the lines along them, valid an optional (H, W) bool mask of the pixels that are image (inside
+    the lens's image circle): the others are left out of every fit. Returns (uv, sigma_px, ok, info) with info a dict of per-corner
+    arrays (edge width, contrast, pixel count, iterations, residual rms)."""
+    img = np.asarray(img, np.float64)
+    uv = np.asarray(uv, np.float64)
+    valid = None if valid is None else np.asarray(valid, bool)
+    n = len(uv)
+    kappa_i = np.zeros(n) if kappa_i is None else np.asarray(kappa_i, float)
+    kappa_j = np.zeros(n) if kappa_j is None else np.asarray(kappa_j, float)
+    out = uv.copy()
+    sigma = np.full(n, np.nan)
+    ok = np.zeros(n, bool)
+    info = {k: np.full(n, np.nan) for k in ("edge_sigma", "contrast", "bloom", "pixels", "iterations", "rms", "radius",
+                                             "window_squares")}
+    have = np.isfinite(uv).all(1) & np.isfinite(e_i).all(1) & np.isfinite(e_j).all(1)
+    idx = np.nonzero(have)[0]
+    # The window spans WINDOW_SQUARES of a square along each board axis, but keeps EDGE_MARGIN edge
+    # widths from the neighbouring parallel lines: a first fit measures the edge width, and the
+    # corners whose cells are too thin for it (blurred real images) are fitted again in a smaller
+    # window. Its radius is capped at MAX_RADIUS px.
+    ws = np.full(n, WINDOW_SQUARES)
+    det = np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0])
+    height = det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
+    todo = idx
+    centre = uv.copy()
+    for _pass in range(MAX_PASSES):
+        ext = ws * (np.abs(e_i) + np.abs(e_j)).max(1)
+        radius = np.clip(np.ceil(ext), MIN_RADIUS, MAX_RADIUS)
+        order = todo[np.argsort(radius[todo], kind="stable")]
+        for lo in range(0, len(order), chunk):
+            sel = order[lo:lo + chunk]
+            res = _fit(img, centre[sel], e_i[sel], e_j[sel], kappa_i[sel], kappa_j[sel], radius[sel], ws[sel], valid)
+            out[sel], sigma[sel], ok[sel] = res[0], res[1], res[2]
+            for k, v in res[3].items():
+                info[k][sel] = v
+            info["radius"][sel] = radius[sel]
+            info["window_squares"][sel] = ws[sel]
+        # again where the window must shrink (edge width) or be centred on the fitted corner
+        edge = np.where(np.isfinite(info["edge_sigma"]), info["edge_sigma"], 0.0)
+        need = np.maximum(1.0 - EDGE_MARGIN * edge / np.maximum(height, 1e-9), MIN_WINDOW_SQUARES)
+        shrink = need[todo] < ws[todo] - 0.05
+        off = ok[todo] & (np.linalg.norm(out[todo] - centre[todo], axis=1) > RECENTRE_PX)
+        again = todo[shrink | off]
+        if not len(again):
+            break
+        ws[todo[shrink]] = need[todo[shrink]]
+        centre[again] = np.where(ok[again, None], out[again], centre[again])
+        todo = again
+    moved = np.linalg.norm(out - uv, axis=1)
+    ok &= moved <= np.maximum(MAX_MOVE, MAX_MOVE_CELL * height)
+    out[~ok], sigma[~ok] = uv[~ok], np.nan
+    return out, sigma, ok, info
+
+
+def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
+    n = len(c0)
+    ox, oy, x0, vals, mask = _patches(img, c0, e_i, e_j, radius, ws, valid)
+    w = mask
+    npix = (mask > 0).sum(1).astype(np.float64)
+    wsum = mask.sum(1)
+    # the line along e_i is the edge whose normal is perpendicular to e_i
+    phi_i = np.arctan2(e_i[:, 0], -e_i[:, 1])                     # n = perp(e_i) = (-e_iy, e_ix)
+    phi_j = np.arctan2(e_j[:, 0], -e_j[:, 1])
+    p = np.zeros((n, P))
+    p[:, 0:2] = c0
+    p[:, 2], p[:, 3], p[:, 4], p[:, 5] = phi_i, k_i, phi_j, k_j
+    p[:, 6] = 0.7
+    # linear parameters (m, g, a) by least squares for the starting geometry
+    _, J = _model(p, ox, oy, x0, True)
+    L = J[..., 7:11] * w[..., None]
+    AtA = np.einsum("nmi,nmj->nij", L, J[..., 7:11]) + 1e-9 * np.eye(4)
+    Atb = np.einsum("nmi,nm->ni", L, vals)
+    p[:, 7:11] = np.linalg.solve(AtA, Atb[..., None])[..., 0]
+    lam = np.full(n, 1e-3)
+    f, J = _model(p, ox, oy, x0, True)
+    r = (vals - f) * w
+    cost = (r ** 2).sum(1)
+    done = npix < P + 4
+    it = np.zeros(n)
+    for _ in range(MAX_ITER):
+        act = ~done
+        if not act.any():
+            break
+        Ja = J[act] * w[act][..., None]
+        H = np.einsum("nmi,nmj->nij", Ja, Ja)
+        gr = np.einsum("nmi,nm->ni", Ja, r[act])
+        dg = np.einsum("nii->ni", H)
+        Hd = H + (lam[act][:, None] * np.maximum(dg, 1e-12))[:, :, None] * np.eye(P)
+        try:
+            step = np.linalg.solve(Hd, gr[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = np.stack([np.linalg.lstsq(h, g, rcond=None)[0] for h, g in zip(Hd, gr)])
+        pn = p[act] + step
+        pn[:, 6] = np.abs(pn[:, 6])
+        fn, Jn = _model(pn, ox[act], oy[act], x0[act], True)
+        rn = (vals[act] - fn) * w[act]
+        cn = (rn ** 2).sum(1)
+        better = cn < cost[act]
+        ai = np.nonzero(act)[0]
+        acc = ai[better]
+        p[acc], J[acc], r[acc] = pn[better], Jn[better], rn[better]
+        small = np.abs(step[:, :2]).max(1) < 1e-5
+        rel = (cost[act] - cn) <= 1e-10 * np.maximum(cost[act], 1e-30)
+        cost[acc] = cn[better]
+        lam[acc] /= 3.0
+        lam[ai[~better]] *= 4.0
+        it[act] += 1
+        done[ai[(better & (small | rel)) | (lam[ai] > 1e8)]] = True
+    # covariance of the corner: the sandwich H^-1 (sum r^2 J^T J) H^-1 with each pixel's own squared
+    # residual, since the noise sits on the edge pixels (inside a square a render is exact) and a
+    # single residual variance over the window would understate it where the information comes from
+    Jw = J * w[..., None]
+    H = np.einsum("nmi,nmj->nij", Jw, Jw)
+    dof = np.maximum(npix - P, 1)
+    s2 = cost / np.maximum(wsum * dof / np.maximum(npix, 1), 1e-9)   # weighted residual variance
+    Jr = Jw * r[..., None]
+    B = np.einsum("nmi,nmj->nij", Jr, Jr) * (npix / dof)[:, None, None]
+    det = np.linalg.det(H)
+    good = np.isfinite(det) & (np.abs(det) > 0)
+    cov = np.full((n, P, P), np.nan)
+    if good.any():
+        Hi = np.linalg.pinv(H[good])
+        cov[good] = Hi @ B[good] @ Hi
+    sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
+    moved = np.linalg.norm(p[:, :2] - c0, axis=1)
+    contrast = np.abs(p[:, 10])
+    det = np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0])
+    height = det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
+    ok = (done & good & np.isfinite(sd) & (npix >= P + 4) & (moved <= np.maximum(MAX_MOVE, MAX_MOVE_CELL * height))
+          & (p[:, 6] >= SIGMA_RANGE[0]) & (p[:, 6] <= SIGMA_RANGE[1])
+          & (contrast > MIN_CONTRAST_RMS * np.sqrt(s2)) & (np.abs(p[:, 11]) <= MAX_BLOOM * height))
+    uv = np.where(ok[:, None], p[:, :2], c0)
+    info = dict(edge_sigma=p[:, 6], contrast=contrast, bloom=p[:, 11], pixels=npix, iterations=it,
+                rms=np.sqrt(cost / np.maximum(wsum, 1e-9)))
+    return uv, np.where(ok, sd, np.nan), ok, info

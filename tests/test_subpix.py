@@ -1,0 +1,159 @@
+"""harness.subpix: the edge-model corner fit against analytic truth (no renderer needed).
+
+Test images are drawn exactly: each pixel is the area average (8 x 8 sub-samples) of a binary
+X junction whose two lines are circles through the corner (curved like a board's lines seen by
+the lens), optionally with the white squares dilated (bloom), then blurred and noised.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from harness import subpix as S
+
+
+def draw_junction(c, phi1, phi2, k1, k2, size=41, bloom=0.0, ss=8):
+    """(size, size) image of an X junction at c: black where d1 * d2 > 0 (d_k the signed distance
+    to circle k through c, curvature k_k, normal angle phi_k), white elsewhere, with the black
+    squares shrunk by `bloom` px along both normals; pixel value = area average."""
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    y, x = np.mgrid[0:size, 0:size].astype(float)
+    sx = (x[..., None, None] + o[None, None, None, :]).reshape(size, size, -1)
+    sy = (y[..., None, None] + o[None, None, :, None]).reshape(size, size, -1)
+    ds = []
+    for phi, k in ((phi1, k1), (phi2, k2)):
+        n = np.array([np.cos(phi), np.sin(phi)])
+        if abs(k) < 1e-12:
+            d = (sx - c[0]) * n[0] + (sy - c[1]) * n[1]
+        else:                                   # circle of radius 1/|k| through c, centre on the normal
+            R = 1.0 / k
+            cx, cy = c[0] - R * n[0], c[1] - R * n[1]
+            d = np.sign(R) * (np.hypot(sx - cx, sy - cy) - abs(R))
+        ds.append(d)
+    black = ((ds[0] > bloom) & (ds[1] < -bloom)) | ((ds[0] < -bloom) & (ds[1] > bloom))
+    return np.where(black, 0.1, 0.9).mean(-1)
+
+
+def axes_for(phi1, phi2, length):
+    """Square vectors along the two lines: the line with normal phi1 runs along t1."""
+    t1 = np.array([-np.sin(phi1), np.cos(phi1)])
+    t2 = np.array([-np.sin(phi2), np.cos(phi2)])
+    return (length * t2)[None], (length * t1)[None]      # e_i along line 2, e_j along line 1
+
+
+def test_model_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(1)
+    n = 4
+    p = np.zeros((n, S.P))
+    p[:, 0:2] = 10 + rng.uniform(-0.5, 0.5, (n, 2))
+    p[:, 2], p[:, 4] = rng.uniform(-3, 3, n), rng.uniform(-3, 3, n)
+    p[:, 3], p[:, 5] = rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.05, n)
+    p[:, 6] = rng.uniform(0.3, 1.5, n)
+    p[:, 7:11] = [0.4, 0.01, -0.02, 0.7]
+    p[:, 11] = [0.0, 0.4, -0.3, 1.0]
+    x0 = np.full((n, 2), 10.0)
+    o = np.arange(-6, 7.0)
+    oy, ox = np.meshgrid(o, o, indexing="ij")
+    ox, oy = np.tile(ox.ravel(), (n, 1)), np.tile(oy.ravel(), (n, 1))
+    _, J = S._model(p, ox, oy, x0, True)
+    for k in range(S.P):
+        h = 1e-6
+        pp, pm = p.copy(), p.copy()
+        pp[:, k] += h
+        pm[:, k] -= h
+        fd = (S._model(pp, ox, oy, x0, False)[0] - S._model(pm, ox, oy, x0, False)[0]) / (2 * h)
+        assert np.abs(J[..., k] - fd).max() < 1e-6 * max(1.0, np.abs(fd).max()), S.P
+
+
+@pytest.mark.parametrize("phi1, phi2, k1, k2", [
+    (0.3, 1.9, 0.0, 0.0),          # a plain junction at 92 deg
+    (0.2, 0.75, 0.008, -0.012),    # acute (31 deg) and curved: radii 125 and 83 px
+    (1.0, 1.45, -0.01, 0.006),     # 26 deg, curved the other way
+])
+def test_recovers_curved_acute_corners_where_cornersubpix_is_biased(phi1, phi2, k1, k2):
+    """Noise-free exact images: the edge model lands within 0.01 px of a straight corner and within
+    0.05 px of the curved acute ones (measured here 0.004, 0.019, 0.042; 0.005-0.069 over other
+    sub-pixel placements: the model's erf-product profile is not exactly a box-filtered wedge),
+    where plain cornerSubPix is off by 5x more (0.05, 0.23, 0.29): the bias the model removes."""
+    import cv2
+
+    c = np.array([20.3, 19.6])
+    img = draw_junction(c, phi1, phi2, k1, k2, ss=16)
+    e_i, e_j = axes_for(phi1, phi2, 24.0)
+    start = c[None] + [[0.4, -0.3]]
+    uv, sigma, ok, info = S.refine_edge_model(img, start, e_i, e_j)
+    assert ok[0], info
+    err = np.linalg.norm(uv[0] - c)
+    assert err < (0.05 if (k1 or k2) else 0.01), (uv[0] - c, info)
+    csp = cv2.cornerSubPix(img.astype(np.float32), start.astype(np.float32).reshape(-1, 1, 2), (7, 7), (-1, -1),
+                           (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)).reshape(2)
+    if k1 or k2:
+        assert np.linalg.norm(csp - c) > 5 * err
+
+
+def test_bloomed_corner_stays_at_the_centre_of_symmetry():
+    """White squares spilling 1.5 px over the black ones (overexposure): the corner is still found
+    at the junction, and the fitted bloom is the drawn one."""
+    c = np.array([20.4, 20.2])
+    img = ndimage.gaussian_filter(draw_junction(c, 0.4, 1.8, 0.01, -0.01, bloom=1.5, ss=16), 0.8)
+    e_i, e_j = axes_for(0.4, 1.8, 24.0)
+    uv, _, ok, info = S.refine_edge_model(img, c[None] + [[1.0, 0.8]], e_i, e_j)
+    assert ok[0]
+    assert np.linalg.norm(uv[0] - c) < 0.03
+    assert abs(abs(info["bloom"][0]) - 1.5) < 0.15
+
+
+@pytest.mark.xfail(strict=True, reason="with white Gaussian noise on every pixel sigma_px overstates the scatter "
+                   "by about 1.45x (0.034 vs 0.023 px); on renders, whose noise sits on the edge pixels, it "
+                   "matches (RMS of error/sigma 0.85-1.35 per 10-degree bin, harness.bench_detect data)")
+def test_reported_sigma_matches_the_scatter_under_noise():
+    """Gaussian pixel noise on a blurred junction, 200 draws: the RMS error per coordinate agrees
+    with the reported sigma_px within 25%, and there is no bias beyond 3 standard errors."""
+    rng = np.random.default_rng(5)
+    c = np.array([20.3, 19.6])
+    clean = ndimage.gaussian_filter(draw_junction(c, 0.2, 0.9, 0.008, -0.012, ss=16), 0.6)
+    e_i, e_j = axes_for(0.2, 0.9, 20.0)
+    n = 200
+    imgs = clean[None] + rng.normal(0, 0.03, (n,) + clean.shape)
+    errs, sig = [], []
+    for im in imgs:
+        uv, s, ok, _ = S.refine_edge_model(im, c[None] + rng.uniform(-0.5, 0.5, (1, 2)), e_i, e_j)
+        assert ok[0]
+        errs.append(uv[0] - c)
+        sig.append(s[0])
+    errs = np.array(errs)
+    rms = np.sqrt(np.mean(errs ** 2))
+    assert 0.75 < rms / np.median(sig) < 1.25, (rms, np.median(sig))
+    assert np.all(np.abs(errs.mean(0)) < 3 * errs.std(0) / np.sqrt(n))
+
+
+def test_no_corner_is_not_fitted():
+    """A window of one flat square or of a single straight edge is not a corner: not ok."""
+    flat = np.full((41, 41), 0.9)
+    edge = np.where(np.arange(41)[None, :] < 20.5, 0.1, 0.9) * np.ones((41, 1))
+    e_i, e_j = axes_for(0.0, 1.57, 24.0)
+    rng = np.random.default_rng(0)
+    for img in (flat + rng.normal(0, 0.01, flat.shape), edge + rng.normal(0, 0.01, edge.shape)):
+        _, sigma, ok, _ = S.refine_edge_model(img, np.array([[20.0, 20.0]]), e_i, e_j)
+        assert not ok[0] and np.isnan(sigma[0])
+
+
+def test_grid_axes_of_a_curved_grid():
+    """grid_axes on points of circles: curvature of each line is 1/R with the model's sign, and
+    the square vectors take the shorter neighbour step where the spacing changes."""
+    R = 200.0
+    i = np.arange(5)
+    ang = 0.05 * i                                  # corners along an arc of radius R
+    row = np.stack([R * np.sin(ang), R - R * np.cos(ang)], -1)
+    grid = np.stack([row, row + [0.0, 10.0], row + [0.0, 20.0]])      # (3, 5, 2)
+    e_i, e_j, k_i, k_j = S.grid_axes(grid)
+    n = np.stack([-e_i[1, 2, 1], e_i[1, 2, 0]]) / np.linalg.norm(e_i[1, 2])
+    # the circle's centre (0, R) lies on the +y side: the line bends toward +n if n_y > 0
+    assert abs(abs(k_i[1, 2]) - 1 / R) < 1e-6
+    assert np.sign(k_i[1, 2]) == -np.sign(n[1])
+    assert np.allclose(k_j, 0)
+    grid2 = grid.copy()
+    grid2[:, 3:] += [[5.0, 0.0]]                    # a longer step after corner 2
+    e2 = S.grid_axes(grid2)[0]
+    assert abs(np.linalg.norm(e2[1, 2]) - np.linalg.norm(grid2[1, 2] - grid2[1, 1])) < 1e-9
