@@ -5,7 +5,7 @@ The rendered check uses harness.render on a scene of this file: pancam_like at 1
 inside the image circle (asserted: the detector rejects partial boards by design), corners to
 about 124 degrees. What holds today is asserted hard; the issue's RMS target to 120 degrees is
 reached with the edge-model refinement (harness.subpix); its ratio target (no bin above 1.5x the
-near-axis bin) is not (about 1.8x at 110-120 degrees) and is an xfail(strict) test, so it turns
+near-axis bin) is not (about 1.6x at 110-120 degrees) and is an xfail(strict) test, so it turns
 red the day it passes.
 """
 from __future__ import annotations
@@ -247,7 +247,7 @@ def test_uncertainty_orders_the_errors(rendered):
 
 def test_issue_target_blind_rms_to_120_degrees(rendered):
     """The issue's absolute target: blind RMS per coordinate <= 0.08 px in every bin to 120 degrees
-    (measured with the edge model: 0.015-0.022 px to 100 degrees, 0.026 at 100-110, 0.035 at
+    (measured with the edge model: 0.012-0.020 px to 100 degrees, 0.027 at 100-110, 0.030 at
     110-120; cornerSubPix alone gave 0.082 and 0.098 there)."""
     ds, blind, _, _ = rendered
     zr = zenith_report(blind, ds.truth)
@@ -257,7 +257,7 @@ def test_issue_target_blind_rms_to_120_degrees(rendered):
 
 @pytest.mark.xfail(strict=True, reason="issue 4 ratio target not reached at 1024 px / 16 spp: the edge model "
                    "brought every bin to the noise of its pixels, and the compressed outer field has fewer of "
-                   "them: 110-120 deg is about 1.8x the near-axis bin (0.035 vs 0.019 px)")
+                   "them: 110-120 deg is about 1.6x the near-axis bin (0.030 vs 0.019 px; 0.026 vs 0.016 at 2048 px)")
 def test_issue_target_blind_rms_ratio_to_120_degrees(rendered):
     ds, blind, _, _ = rendered
     zr = zenith_report(blind, ds.truth)
