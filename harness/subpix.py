@@ -89,6 +89,13 @@ def grid_axes(grid: np.ndarray):
     return vecs[0], vecs[1], np.nan_to_num(kaps[0]), np.nan_to_num(kaps[1])
 
 
+def _cell_height(e_i, e_j):
+    """(n,) smaller height of the cell spanned by the square vectors: the distance from a line
+    through the corner to its parallel neighbour."""
+    det = np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0])
+    return det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
+
+
 def _model(p, ox, oy, x0, with_jac):
     """Model values (n, M) at pixel offsets (ox, oy) (n, M) from x0 (n, 2); Jacobian (n, M, P).
 
@@ -189,8 +196,7 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     # corners whose cells are too thin for it (blurred real images) are fitted again in a smaller
     # window. Its radius is capped at MAX_RADIUS px.
     ws = np.full(n, WINDOW_SQUARES)
-    det = np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0])
-    height = det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
+    height = _cell_height(e_i, e_j)
     todo = idx
     centre = uv.copy()
     for _pass in range(MAX_PASSES):
@@ -294,8 +300,7 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
     moved = np.linalg.norm(p[:, :2] - c0, axis=1)
     contrast = np.abs(p[:, 10])
-    det = np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0])
-    height = det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
+    height = _cell_height(e_i, e_j)
     ok = (done & good & np.isfinite(sd) & (npix >= P + 4) & (moved <= np.maximum(MAX_MOVE, MAX_MOVE_CELL * height))
           & (p[:, 6] >= SIGMA_RANGE[0]) & (p[:, 6] <= SIGMA_RANGE[1])
           & (contrast > MIN_CONTRAST_RMS * np.sqrt(s2)) & (np.abs(p[:, 11]) <= MAX_BLOOM * height))
