@@ -89,6 +89,23 @@ def grid_axes(grid: np.ndarray):
     return vecs[0], vecs[1], np.nan_to_num(kaps[0]), np.nan_to_num(kaps[1])
 
 
+def _chunks(order, radius, size):
+    """Split indices (sorted by radius) into chunks of at most `size` whose radii stay within 1.25x
+    of the chunk's first: every window of a chunk is padded to its largest."""
+    lo = 0
+    while lo < len(order):
+        hi = lo + 1
+        while hi < len(order) and hi - lo < size and radius[order[hi]] <= 1.25 * radius[order[lo]]:
+            hi += 1
+        yield order[lo:hi]
+        lo = hi
+
+
+def _gram(A, B):
+    """(n, p, q) = A^T B per corner for A (n, M, p), B (n, M, q): batched BLAS, not einsum."""
+    return A.transpose(0, 2, 1) @ B
+
+
 def _cell_height(e_i, e_j):
     """(n,) smaller height of the cell spanned by the square vectors: the distance from a line
     through the corner to its parallel neighbour."""
@@ -167,8 +184,11 @@ def _patches(img, c0, e_i, e_j, radius, ws, valid=None):
     t = Ainv[:, 1, 0:1] * rx + Ainv[:, 1, 1:2] * ry
     mask = (inside & (np.abs(s) <= ws[:, None]) & (np.abs(t) <= ws[:, None])
             & (np.maximum(np.abs(rx), np.abs(ry)) <= radius[:, None]) & good[:, None])
-    mask = mask.astype(np.float64)
-    return ox, oy, x0, vals, mask
+    # keep only the window's pixels (each row padded to the longest window of the chunk)
+    m = int(mask.sum(1).max()) if n else 0
+    keep = np.argsort(~mask, axis=1, kind="stable")[:, :max(m, 1)]
+    take = lambda a: np.take_along_axis(a, keep, axis=1)  # noqa: E731
+    return take(ox), take(oy), x0, take(vals), take(mask).astype(np.float64)
 
 
 def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray,
@@ -203,8 +223,7 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
         ext = ws * (np.abs(e_i) + np.abs(e_j)).max(1)
         radius = np.clip(np.ceil(ext), MIN_RADIUS, MAX_RADIUS)
         order = todo[np.argsort(radius[todo], kind="stable")]
-        for lo in range(0, len(order), chunk):
-            sel = order[lo:lo + chunk]
+        for sel in _chunks(order, radius, chunk):
             res = _fit(img, centre[sel], e_i[sel], e_j[sel], kappa_i[sel], kappa_j[sel], radius[sel], ws[sel], valid)
             out[sel], sigma[sel], ok[sel] = res[0], res[1], res[2]
             for k, v in res[3].items():
@@ -244,8 +263,8 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     # linear parameters (m, g, a) by least squares for the starting geometry
     _, J = _model(p, ox, oy, x0, True)
     L = J[..., 7:11] * w[..., None]
-    AtA = np.einsum("nmi,nmj->nij", L, J[..., 7:11]) + 1e-9 * np.eye(4)
-    Atb = np.einsum("nmi,nm->ni", L, vals)
+    AtA = _gram(L, J[..., 7:11]) + 1e-9 * np.eye(4)
+    Atb = (L.transpose(0, 2, 1) @ vals[..., None])[..., 0]
     p[:, 7:11] = np.linalg.solve(AtA, Atb[..., None])[..., 0]
     lam = np.full(n, 1e-3)
     f, J = _model(p, ox, oy, x0, True)
@@ -258,9 +277,9 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
         if not act.any():
             break
         Ja = J[act] * w[act][..., None]
-        H = np.einsum("nmi,nmj->nij", Ja, Ja)
-        gr = np.einsum("nmi,nm->ni", Ja, r[act])
-        dg = np.einsum("nii->ni", H)
+        H = _gram(Ja, Ja)
+        gr = (Ja.transpose(0, 2, 1) @ r[act][..., None])[..., 0]
+        dg = np.diagonal(H, axis1=1, axis2=2)
         Hd = H + (lam[act][:, None] * np.maximum(dg, 1e-12))[:, :, None] * np.eye(P)
         try:
             step = np.linalg.solve(Hd, gr[..., None])[..., 0]
@@ -286,11 +305,11 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     # residual, since the noise sits on the edge pixels (inside a square a render is exact) and a
     # single residual variance over the window would understate it where the information comes from
     Jw = J * w[..., None]
-    H = np.einsum("nmi,nmj->nij", Jw, Jw)
+    H = _gram(Jw, Jw)
     dof = np.maximum(npix - P, 1)
     s2 = cost / np.maximum(wsum * dof / np.maximum(npix, 1), 1e-9)   # weighted residual variance
     Jr = Jw * r[..., None]
-    B = np.einsum("nmi,nmj->nij", Jr, Jr) * (npix / dof)[:, None, None]
+    B = _gram(Jr, Jr) * (npix / dof)[:, None, None]
     det = np.linalg.det(H)
     good = np.isfinite(det) & (np.abs(det) > 0)
     cov = np.full((n, P, P), np.nan)
