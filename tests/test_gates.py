@@ -125,9 +125,10 @@ def test_gate_a_truth_no_model_matches_central_shows_errors_noise_cannot_explain
     assert r > 3.0, f"ocam: 1 m reprojection p95 only {r:.1f}x its noise bound: the mismatch is hidden"
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: AME's pupil and HH terms absorb most of a 0.5 deg zenith "
-                   "ripple (2.4x the noise bound, against 0.77x on a matched truth) and report a spurious pupil shift")
 def test_gate_a_truth_no_model_matches_ame_shows_errors_noise_cannot_explain(wobble_truth):
+    """Measured 6.1x the noise bound. With the cornerSubPix-only detector (0.06 px corners) it was
+    2.4x: AME's pupil and HH terms absorbed most of the ripple within that noise; the edge-model
+    detector (0.025 px) lowers the bound enough for the mismatch to show."""
     s, fits, truth = wobble_truth
     r, _, _ = ratio_to_noise(s, fits, "ame", truth)
     print(f"wobble truth, ame: 1 m reprojection p95 = {r:.2f}x the noise bound")
