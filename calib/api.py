@@ -36,6 +36,8 @@ def calibrate(corners, model, image_size, *, order=None, **options) -> CalibResu
     check_model(model)
     size = check_image_size(image_size)
     order = _check_order(model, order)
+    if opts.board_affine and model != "ocam":
+        raise CalibError(f"board_affine applies to the ocam model only, not {model}")
     table = check_corners(corners, size)
     obs = observations_from_table(table)
     fit = PIPELINES[model](obs, size, order, opts)

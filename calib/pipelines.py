@@ -25,7 +25,7 @@ from lens_models import AmeModel, KbModel, OcamModel, PinholeModel, point_zenith
 from .checks import CalibError
 from .init_central import linear_init, search_center
 from .init_poses import poses_from_rays, zhang_init
-from .problem import BundleProblem, Observations
+from .problem import BOARD_NAMES, BundleProblem, Observations
 from .solver import LOSSES, SolveResult, solve
 
 WORK_ZENITH = 179.0          # working models: valid range = monotonic range, not a declared circle
@@ -53,6 +53,7 @@ class Options:
     hh: bool = True                  # ame: fit the hyper-hemispherical extension h3, h4 (False: pupil only)
     alpha: float = 0.01              # ame: significance level of the nested test
     pupil_tol_mm: float = 1.0        # ame: 3-sigma radial shift at the edge below this = "constrained"
+    board_affine: bool = False       # ocam: also fit the printed board's Y scale and shear (calib.problem)
     allow_unconverged: bool = False  # return (not raise) a fit that did not converge
     progress: bool = False           # one line per stage on stderr
 
@@ -134,8 +135,10 @@ def fit_ocam(obs, image_size, order, opts) -> Fit:
     init = central_init(obs, image_size, order, opts)
     _say(opts, f"ocam linear init: centre ({init.center[0]:.2f}, {init.center[1]:.2f}), "
                f"angular error {np.degrees(init.error_rad):.3g} deg")
-    intr0 = np.concatenate([init.center, [1.0, 0.0, 0.0], init.poly])
-    prob = BundleProblem(obs, _ocam_make(image_size), intr0.size)
+    n = init.poly.size
+    nb = len(BOARD_NAMES) if opts.board_affine else 0
+    intr0 = np.concatenate([init.center, [1.0, 0.0, 0.0], init.poly, np.zeros(nb)])
+    prob = BundleProblem(obs, _ocam_make(image_size), intr0.size, board_affine=opts.board_affine)
     free = np.ones(intr0.size, bool)
     free[4] = False                                     # e = 0: rotation gauge (calib.gauge)
     free[6] = False                                     # a1 = 0 (OCamCalib)
@@ -144,8 +147,9 @@ def fit_ocam(obs, image_size, order, opts) -> Fit:
     r1 = _run(prob, x0, free & False, True, opts, stages, "ocam poses", max_iter=30, ftol=STAGE_FTOL)
     _require_start(r1, "ocam refinement")
     r2 = _run(prob, r1.x, free, True, opts, stages, "ocam joint")
-    names = OcamModel(image_size, intr0[:2], intr0[2:5], intr0[5:], WORK_ZENITH, check=False).param_names
-    return Fit(prob, r2, names, free, lambda p, zen: OcamModel(image_size, p[0:2], p[2:5], p[5:], zen), stages)
+    names = OcamModel(image_size, intr0[:2], intr0[2:5], intr0[5:5 + n], WORK_ZENITH, check=False).param_names
+    names += BOARD_NAMES[:nb]
+    return Fit(prob, r2, names, free, lambda p, zen: OcamModel(image_size, p[0:2], p[2:5], p[5:5 + n], zen), stages)
 
 
 # --- ame -------------------------------------------------------------------------------------

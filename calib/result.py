@@ -113,6 +113,10 @@ def finalize(model_name, fit, obs, table, seconds, opts, res=None, free_intr=Non
         held = [n for i, n in enumerate(names) if free_intr[i] and (res.x[i] <= fit.lower[i] or res.x[i] >= fit.upper[i])]
         if held:                    # a parameter on its bound: its std describes the boundary, not the data
             lens.fit["at_bound"] = held
+    if prob.nb:                     # the printed board's fitted scale and shear (calib.problem)
+        s, k = intr[P_intr - prob.nb:]
+        lens.fit["board"] = {"scale_y": float(1.0 + s), "shear": float(k), "std_scale_y": std.get("board_sy", 0.0),
+                             "std_shear": std.get("board_shear", 0.0)}
     residuals = residuals_frame(table, obs, lens, res.residuals, Pc)
     return CalibResult(lens, poses_frame(obs, prob, res.x), residuals, std, cov, names, fit.stages)
 

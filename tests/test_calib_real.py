@@ -9,7 +9,10 @@ import pytest
 import calib
 import lens_models as lm
 from calib.gauge import gauge_fixed
+from calib.synthetic import synthetic_set
+from calib.tables import board_to_camera
 from harness.detect import detect_images
+from lens_models.examples import example_lens
 
 pytestmark = pytest.mark.slow
 
@@ -38,9 +41,14 @@ def _per_image_mean(res):
     return float(r.groupby("pose")["e"].mean().mean())
 
 
-def test_fisheye1_central_fit_converges_and_is_optimal_against_the_peer(shared):
+@pytest.fixture(scope="module")
+def fisheye1(shared):
+    return _detect(shared, "Fisheye1_", (8, 6), 32.5)
+
+
+def test_fisheye1_central_fit_converges_and_is_optimal_against_the_peer(shared, fisheye1):
     size = (1032, 778)
-    corners = _detect(shared, "Fisheye1_", (8, 6), 32.5)
+    corners = fisheye1
     res = calib.calibrate(corners, "ocam", size)
     f = res.fit
     assert f["converged"] and corners["pose"].nunique() >= 12
@@ -61,6 +69,46 @@ def test_fisheye1_central_fit_converges_and_is_optimal_against_the_peer(shared):
           f"max {ang.max():.3f} deg (Z < 80)")
     assert ours_ssr <= peer_ssr
     assert np.max(ang) < 0.3
+
+
+def test_fisheye1_board_shear_is_the_gap_to_the_peer(fisheye1):
+    """The Fisheye1 board is not a perfect grid: fitted with the board's Y scale and shear (calib.problem),
+    its shear is k = -0.0030 +- 0.0001 (the same from corners found py-OCamCalib's way, and from corners
+    re-refined by point symmetry), and the per-point RMS falls from 0.393 to 0.304 px at order 4 and to
+    0.273 at order 5: 0.228 in py-OCamCalib's metric over all 15 views, under the 0.2413 it publishes."""
+    res4 = calib.calibrate(fisheye1, "ocam", (1032, 778), order=4)
+    res = calib.calibrate(fisheye1, "ocam", (1032, 778), order=5, board_affine=True)
+    b = res.fit["board"]
+    print(f"\nFisheye1 with the board's scale and shear fitted (order 5): rms {res.fit['rms_point']:.4f} px per "
+          f"point (order 4 without: {res4.fit['rms_point']:.4f}), {_per_image_mean(res.residuals):.4f} in "
+          f"py-OCamCalib's metric; board Y scale {b['scale_y']:.5f} +- {b['std_scale_y']:.5f}, shear "
+          f"{b['shear']:.5f} +- {b['std_shear']:.5f}")
+    assert res.fit["converged"]
+    assert abs(b["shear"]) > 10 * b["std_shear"]
+    assert res.fit["rms_point"] < 0.8 * res4.fit["rms_point"]
+    assert _per_image_mean(res.residuals) < 0.2413
+
+
+def test_board_affine_recovers_a_sheared_target_exactly():
+    """Perfect corners of an ocam truth seen on a board printed with Y scale 1.002 and shear -0.003: the
+    fit with board_affine recovers both and every intrinsic; the plain fit cannot absorb them."""
+    truth = example_lens("ocam")
+    poses, corners = synthetic_set(truth, 20, 11)
+    s, k = 0.002, -0.003
+    printed = corners.assign(X=corners["X"] + k * corners["Y"], Y=(1 + s) * corners["Y"])
+    q, ok = truth.project(board_to_camera(poses, printed))
+    assert ok.all()
+    corners = corners.assign(u=q[:, 0], v=q[:, 1]).drop(columns="zenith_deg")
+    plain = calib.calibrate(corners, "ocam", truth.image_size)
+    res = calib.calibrate(corners, "ocam", truth.image_size, board_affine=True)
+    assert plain.fit["rms_coord"] > 0.02             # 0.046 px: the poses and intrinsics cannot absorb it
+    assert res.fit["converged"] and res.fit["rms_coord"] < 1e-6
+    assert abs(res.fit["board"]["scale_y"] - (1 + s)) < 1e-9 and abs(res.fit["board"]["shear"] - k) < 1e-9
+    ref = gauge_fixed(truth).params
+    rel = np.abs(res.lens.params - ref) / np.where(ref != 0, np.abs(ref), 1.0)
+    assert rel.max() < 1e-6, res.lens.param_names[int(np.argmax(rel))]
+    with pytest.raises(calib.CalibError, match="board_affine"):
+        calib.calibrate(corners, "kb", truth.image_size, board_affine=True)
 
 
 def test_fisheye2_central_fit(shared):
