@@ -1,6 +1,6 @@
 """hhcal calibrate: fit a lens model to a corners table (SPEC 8).
 
-    hhcal calibrate CORNERS.csv --model ocam|ame|kb|pinhole --image-size W H [--order N] [--out R.toml]
+    hhcal calibrate CORNERS.csv --model ocam|ame|kb|pinhole --image-size W H [--order N] [--board-affine] [--out R.toml]
 
 Writes R.toml (the lens with its [fit] table), R.poses.csv and R.residuals.csv. Bad input and
 a fit that did not converge end with a one-line reason and a non-zero exit; nothing is written.
@@ -28,6 +28,8 @@ def add_arguments(p):
     p.add_argument("--rho-s", type=float, help="ame: fixed rho_s in px (default: searched)")
     p.add_argument("--pupil-bound-mm", type=float, default=50.0, help="ame: bound on the pupil shift (lens size)")
     p.add_argument("--no-nested", action="store_true", help="ame: skip the no-pupil fit and its test")
+    p.add_argument("--board-affine", action="store_true",
+                   help="ocam: also fit the printed board's Y scale and shear (a target printed skewed)")
     p.add_argument("--no-center-search", action="store_true", help="start the centre at the image centre")
     p.add_argument("--max-iter", type=int, default=200)
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -38,6 +40,8 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path(args.corners).with_suffix(f".{args.model}.toml")
     opts = dict(loss=args.loss, f_scale=args.f_scale, max_iter=args.max_iter, progress=not args.quiet,
                 center_search=not args.no_center_search)
+    if args.board_affine:
+        opts["board_affine"] = True
     if args.model == "ame":
         opts.update(rho_s=args.rho_s, pupil_bound_mm=args.pupil_bound_mm, nested=not args.no_nested)
     result = calibrate(corners, args.model, tuple(args.image_size), order=args.order, **opts)
