@@ -5,8 +5,8 @@ The rendered check uses harness.render on a scene of this file: pancam_like at 1
 inside the image circle (asserted: the detector rejects partial boards by design), corners to
 about 124 degrees. What holds today is asserted hard; the issue's RMS target to 120 degrees is
 reached with the edge-model refinement (harness.subpix); its ratio target (no bin above 1.5x the
-near-axis bin) is not (about 1.6x at 110-120 degrees) and is an xfail(strict) test, so it turns
-red the day it passes.
+near-axis bin) is not (1.58x at 1024 px, 1.63x at 2048 px) and is an xfail(strict) test, so it
+turns red the day it passes.
 """
 from __future__ import annotations
 
@@ -225,8 +225,8 @@ def test_blind_accuracy_to_100_degrees(rendered):
 
 def test_seeded_accuracy_to_120_degrees(rendered):
     """Seeded from 0.5 px offsets (the refinement alone): all visible corners kept, RMS per
-    coordinate <= 0.05 px in every bin to 120 degrees (measured with the edge model 0.015-0.02
-    near the axis, 0.025 at 100-110 and 0.03 at 110-120 degrees; cornerSubPix alone: 0.04-0.05,
+    coordinate <= 0.05 px in every bin to 120 degrees (measured with the edge model 0.012-0.020
+    to 100 degrees, 0.025 at 100-110 and 0.029 at 110-120 degrees; cornerSubPix alone: 0.04-0.07,
     0.08 and 0.10)."""
     ds, _, _, seeded = rendered
     zr = zenith_report(seeded, ds.truth)
@@ -255,9 +255,9 @@ def test_issue_target_blind_rms_to_120_degrees(rendered):
     assert (upto["rms_coord"] <= 0.08).all(), upto.to_string()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 ratio target not reached at 1024 px / 16 spp: the edge model "
-                   "brought every bin to the noise of its pixels, and the compressed outer field has fewer of "
-                   "them: 110-120 deg is about 1.6x the near-axis bin (0.030 vs 0.019 px; 0.026 vs 0.016 at 2048 px)")
+@pytest.mark.xfail(strict=True, reason="issue 4 ratio target not reached at 16 spp: the edge model brought "
+                   "every bin to the noise of its pixels, and the compressed outer field has fewer of them: "
+                   "110-120 deg is 1.58x the near-axis bin at 1024 px (0.030 vs 0.019 px) and 1.63x at 2048 px")
 def test_issue_target_blind_rms_ratio_to_120_degrees(rendered):
     ds, blind, _, _ = rendered
     zr = zenith_report(blind, ds.truth)
