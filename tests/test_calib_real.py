@@ -172,7 +172,7 @@ def test_fisheye190_central_fit_centre_and_zenith(fisheye190):
     assert 85.0 < rim < 100.0
 
 
-@pytest.mark.xfail(strict=True, reason="detector: 0.35 px per point with the edge model (its bloom term keeps "
+@pytest.mark.xfail(strict=True, reason="detector: 0.325 px per point with the edge model (its bloom term keeps "
                    "corners at the centre of symmetry where overexposed white squares spill over the black "
                    "ones, and corners it cannot fit, e.g. on squares cut by the paper edge, are dropped: "
                    "1.08 px before); the same grids re-refined by local point symmetry gave 0.266")
