@@ -31,8 +31,9 @@ spacing (a fixed fraction of the distance to the nearest grid neighbour), since 
 changes 4:1 inside one HH image; then the edge-model fit of harness.subpix (the corner's two
 board lines as curved edges with a symmetric profile, fitted to the pixels within 0.6 of a
 square), which removes cornerSubPix's bias on the acute, curved corners of the outer field and
-gives each corner's uncertainty (sigma_px, per coordinate). Where that fit fails, the
-cornerSubPix position is kept with a Foerstner estimate of its uncertainty.
+gives each corner's uncertainty (sigma_px, per coordinate). A corner the fit fails on, or fits with
+a sigma_px above SIGMA_OUTLIER x its image's median (a square cut by the paper's edge, glare), is
+dropped, and the image's report says how many.
 """
 from __future__ import annotations
 
@@ -61,6 +62,7 @@ WIN_MIN, WIN_MAX = 2, 20    # half-window bounds, px
 MIN_COLOUR_CONTRAST = 0.05  # median |square - its neighbours| as a fraction of the image's range
 PARITY_AGREEMENT = 0.9      # fraction of squares whose colour must fit one orientation
 MIN_X_SCORE = 0.3           # below this x_junction_score a refined corner is re-started from its neighbours
+SIGMA_OUTLIER = 5.0         # a corner with sigma_px above this x its image's median is dropped
 CSP_MAX_RUN = 1.0           # px: where cornerSubPix moved a start farther, the edge model tries both
 SEEDED_MAX_MOVE = 3.0       # seeded: a corner may end at most 3x the offset (+0.5 px) from its start
 MAX_PREDICTION_OFF = 0.2    # a corner farther than this x spacing from its neighbours' prediction is re-started
@@ -658,9 +660,23 @@ def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     if not fitted.all():                   # not a clean X junction (cut square, glare): no position to trust
         uv[~fitted], sigma[~fitted] = np.nan, np.nan
         notes.append(f"{int((~fitted).sum())} corners dropped: the edge model did not fit them")
+    wild = _uncertain(sigma)
+    if wild.any():
+        uv[wild], sigma[wild] = np.nan, np.nan
+        notes.append(f"{int(wild.sum())} corners dropped: uncertainty above {SIGMA_OUTLIER:g}x the image's median")
     if not fitted.any():
         return _empty(board, "no corner could be fitted by the edge model", name)
     return ImageResult(uv, sigma, f"{name}+subpix", "", "; ".join(notes))
+
+
+def _uncertain(sigma: np.ndarray) -> np.ndarray:
+    """Corners whose fitted sigma_px exceeds SIGMA_OUTLIER x the median of the image's corners: the
+    edge model fitted them badly (a square cut by the paper's edge, glare), so their positions are
+    not to be trusted. On renders the largest ratio within an image is 2-2.5x (the outer field)."""
+    ok = np.isfinite(sigma)
+    if ok.sum() < 4:
+        return np.zeros(len(sigma), bool)
+    return ok & (sigma > SIGMA_OUTLIER * np.median(sigma[ok]))
 
 
 def _is_x_junction(img, grid, threshold=None):
@@ -727,8 +743,8 @@ def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: 
                   max_move: float = np.inf, valid=None) -> ImageResult:
     """Refine given start positions; windows from the spacing of the seed grid (NaN: not visible).
     A corner that moves more than max_move px from its start has run off (e.g. at the edge of the
-    image circle) and is dropped, as is one the edge model could not fit: the report's detection
-    rate counts them as missed."""
+    image circle) and is dropped, as is one the edge model could not fit or fitted with a sigma_px
+    above SIGMA_OUTLIER x the image's median: the report's detection rate counts them as missed."""
     grid = np.asarray(seed_uv, float).reshape(board.ny, board.nx, 2)
     spacing = local_scale(grid).ravel()
     start = np.asarray(start_uv, float)
@@ -743,6 +759,7 @@ def detect_seeded(img: np.ndarray, board: Board, seed_uv: np.ndarray, start_uv: 
     inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= img.shape[1] - 1) & (uv[:, 1] <= img.shape[0] - 1)
     ran_off = ~(np.linalg.norm(uv - start, axis=-1) <= max_move)
     drop = ~inside | ran_off | ~fitted
+    drop |= _uncertain(np.where(drop, np.nan, sigma))
     uv[drop], sigma[drop] = np.nan, np.nan
     return ImageResult(uv, sigma, "seeded+subpix")
 

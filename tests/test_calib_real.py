@@ -172,10 +172,11 @@ def test_fisheye190_central_fit_centre_and_zenith(fisheye190):
     assert 85.0 < rim < 100.0
 
 
-@pytest.mark.xfail(strict=True, reason="detector: 0.325 px per point with the edge model (its bloom term keeps "
-                   "corners at the centre of symmetry where overexposed white squares spill over the black "
-                   "ones, and corners it cannot fit, e.g. on squares cut by the paper edge, are dropped: "
-                   "1.08 px before); the same grids re-refined by local point symmetry gave 0.266")
 def test_fisheye190_central_fit_rms(fisheye190):
+    """Measured 0.2955 px per point: 1.08 with cornerSubPix corners (the overexposed white squares
+    spill over the black ones, so the black squares do not touch), 0.325 with the edge model's
+    bloom term, 0.2955 once the corners whose fitted sigma_px is above 5x their image's median
+    (next to squares cut by the paper's edge) are dropped; a point-symmetry re-refinement of the
+    same grids (scratch) gave 0.266."""
     _, _, res = fisheye190
     assert res.fit["rms_point"] < 0.3

@@ -52,8 +52,9 @@ def test_real_images_board_found(real, prefix):
     (nx, ny), n, need = REAL_SETS[prefix]
     _, corners, report = real[prefix]
     assert report["ok"].sum() >= need, report[~report["ok"]][["path", "reason"]].to_string()
-    # a corner the edge model cannot fit (a square cut by the paper's edge) is dropped, no more
-    assert (report.loc[report["ok"], "n_corners"] >= nx * ny - 2).all(), report.to_string()
+    # corners the edge model cannot fit, or fits with an outlying sigma (squares cut by the paper's
+    # edge in Fisheye190deg), are dropped: a found board keeps >= 90% of them (measured 39-42 of 42)
+    assert (report.loc[report["ok"], "n_corners"] >= 0.9 * nx * ny).all(), report.to_string()
     assert set(corners["corner"]) == set(range(nx * ny))
 
 
