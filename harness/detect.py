@@ -29,7 +29,7 @@ the one given) or one whose rows jump.
 Subpixel refinement: cv2.cornerSubPix per corner with a window that follows the local
 spacing (a fixed fraction of the distance to the nearest grid neighbour), since the scale
 changes 4:1 inside one HH image; then the edge-model fit of harness.subpix (the corner's two
-board lines as curved edges with a symmetric profile, fitted to the pixels within 0.6 of a
+board lines as curved edges with a symmetric profile, fitted to the pixels within 0.75 of a
 square), which removes cornerSubPix's bias on the acute, curved corners of the outer field and
 gives each corner's uncertainty (sigma_px, per coordinate). A corner the fit fails on, or fits with
 a sigma_px above SIGMA_OUTLIER x its image's median (a square cut by the paper's edge, glare), is
@@ -528,8 +528,8 @@ def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray, axes=N
     than CSP_MAX_RUN px away: the fit with the smaller residual wins). valid: optional (H, W) mask
     of the pixels inside the image circle (the edge model leaves the others out).
     Returns (uv, sigma_px, moved_px, fitted): sigma from the edge model where it fitted (fitted
-    True), else the Foerstner estimate of cornerSubPix's fit (fitted False: callers that asked
-    for the edge model drop such corners, see detect_blind)."""
+    True), else NaN with cornerSubPix's position (fitted False: callers that asked for the edge
+    model drop such corners, see detect_blind)."""
     out = uv.astype(np.float32).copy()
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     h, w_img = img.shape
@@ -541,7 +541,7 @@ def refine_corners(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray, axes=N
         cv2.cornerSubPix(img, pts, (int(w), int(w)), (-1, -1), crit)
         out[sel] = pts.reshape(-1, 2)
     out = out.astype(np.float64)
-    sigma = foerstner_sigma(img, out, half_win)
+    sigma = np.full(len(uv), np.nan)
     fitted = np.zeros(len(uv), bool)
     if axes is not None and inside.any():
         sel = np.nonzero(inside & np.isfinite(out).all(-1))[0]
@@ -564,34 +564,6 @@ def corner_axes(grid: np.ndarray):
 
 def _take(axes, sel):
     return tuple(a[sel] for a in axes)
-
-
-def foerstner_sigma(img: np.ndarray, uv: np.ndarray, half_win: np.ndarray) -> np.ndarray:
-    """Per-coordinate standard deviation of each corner from the gradient-orthogonality fit that
-    cornerSubPix solves: each pixel p of the window gives g^T q = g^T p; with A = sum(w g g^T) and
-    residuals e = g^T (p - q), the sandwich covariance A^-1 (sum w^2 e^2 g g^T) A^-1 (robust to
-    unequal noise; neighbouring pixels' correlation is ignored); sigma = sqrt(trace / 2)."""
-    gy, gx = np.gradient(img.astype(np.float64))
-    W = int(half_win.max())
-    off = np.arange(-W, W + 1, dtype=np.float64)
-    oy, ox = np.meshgrid(off, off, indexing="ij")
-    px = uv[:, 0, None, None] + ox
-    py = uv[:, 1, None, None] + oy
-    inside = (np.abs(ox) <= half_win[:, None, None]) & (np.abs(oy) <= half_win[:, None, None])
-    wgt = np.exp(-(ox ** 2 + oy ** 2) / (2 * np.maximum(half_win, 1)[:, None, None] ** 2)) * inside
-    coords = [py.ravel(), px.ravel()]
-    g1 = ndimage.map_coordinates(gx, coords, order=1, mode="nearest").reshape(px.shape)
-    g2 = ndimage.map_coordinates(gy, coords, order=1, mode="nearest").reshape(px.shape)
-    A = np.stack([np.stack([(wgt * g1 * g1).sum((1, 2)), (wgt * g1 * g2).sum((1, 2))], -1),
-                  np.stack([(wgt * g1 * g2).sum((1, 2)), (wgt * g2 * g2).sum((1, 2))], -1)], -2)
-    e2w2 = (wgt * (g1 * ox + g2 * oy)) ** 2                 # (w e)^2 with e = g^T (p - q)
-    B = np.stack([np.stack([(e2w2 * g1 * g1).sum((1, 2)), (e2w2 * g1 * g2).sum((1, 2))], -1),
-                  np.stack([(e2w2 * g1 * g2).sum((1, 2)), (e2w2 * g2 * g2).sum((1, 2))], -1)], -2)
-    det = np.linalg.det(A)
-    Ainv = np.linalg.inv(np.where((det > 1e-30)[:, None, None], A, np.eye(2)))
-    cov = Ainv @ B @ Ainv
-    tr = np.where(det > 1e-30, cov[:, 0, 0] + cov[:, 1, 1], np.nan)
-    return np.sqrt(tr / 2)
 
 
 def check_rows(grid: np.ndarray) -> None:
