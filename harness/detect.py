@@ -311,7 +311,23 @@ FINDERS = (
 
 
 def find_grid(img8: np.ndarray, board: Board, finders=FINDERS):
-    """First finder that returns the full nx x ny grid: (grid (ny, nx, 2), name) or (None, tried)."""
+    """First finder that returns the full nx x ny grid: (grid (ny, nx, 2), name) or (None, tried).
+
+    OpenCV's finders are not history-free: the same image can be found or missed depending on
+    which images the process searched before (measured: a render missed by findChessboardCornersSB
+    after 19 other images, found when searched alone or after fewer; the same with one thread and
+    OpenCL off). So each image is searched in a process of its own, forked from a server process
+    that has searched nothing (harness.finder_server; ISOLATE): the same image gives the same result whatever came before it."""
+    if ISOLATE and finders is FINDERS:
+        from . import finder_server
+        return finder_server.find(img8, board)
+    return _find_grid(img8, board, finders)
+
+
+ISOLATE = True
+
+
+def _find_grid(img8, board, finders=FINDERS):
     size = (board.nx, board.ny)
     for name, pre, finder in finders:
         c = finder(pre(img8) if pre else img8, size)

@@ -265,3 +265,29 @@ def test_issue_target_blind_rms_ratio_to_120_degrees(rendered):
     upto = zr[zr["zenith_hi"] <= 120]
     ref = zr[zr["visible"] >= 20]["rms_coord"].iloc[0]
     assert (upto["rms_coord"] <= 1.5 * ref).all()
+
+
+def test_finders_do_not_depend_on_the_images_searched_before(tmp_path_factory):
+    """OpenCV's findChessboardCornersSB keeps state between calls in one process (measured with
+    opencv 5.1: image 19 of this scene, a fully visible board at 85-134 degrees, is missed when
+    images 0-18 were searched before it in the same process and found when searched alone). With the
+    finders run in a fresh process per image (harness.finder_server) the result is the same either
+    way, and the board is found."""
+    pytest.importorskip("mitsuba")
+    from harness.dataset import load_dataset
+    from harness.render import render_dataset
+    from harness import finder_server
+    from harness.scene import load_scene
+
+    d = accuracy_scene(1024)
+    d["poses"]["count"], d["seed"] = 32, 11
+    ds = load_dataset(render_dataset(None, load_scene(d), tmp_path_factory.mktemp("history_ds"), progress=False))
+    board = D._scene_board(ds.scene)
+    paths = list(ds.image_paths)
+    for p in paths[:19]:
+        D.find_grid(D.to_uint8(D.read_image(p)), board)
+    after = D.find_grid(D.to_uint8(D.read_image(paths[19])), board)
+    alone = finder_server.find(D.to_uint8(D.read_image(paths[19])), board)   # a process of its own
+    assert alone[0] is not None, alone[1]
+    assert after[1] == alone[1], f"after 19 other images: {after[1]}; alone: {alone[1]}"
+    np.testing.assert_array_equal(after[0], alone[0])
