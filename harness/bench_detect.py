@@ -2,11 +2,15 @@
 on the same rendered images, at 1024 and 2048 px (issue 4).
 
     python -m harness.bench_detect [--sizes 1024 2048] [--poses 6] [--reps 2] [--out DIR]
-    python -m harness.bench_detect --accuracy [--sizes 1024 2048]
+    python -m harness.bench_detect --accuracy [--sizes 1024 2048] [--boards 8] [--seed 7]
 
 --accuracy instead measures the detector against truth per 10-degree zenith bin, blind and
 seeded (0.5 px offsets), on accuracy_scene(size): the scene of tests/test_detect.py (8 boards
-wholly inside the image circle, centres within 115 degrees, 16 spp) rendered at each size.
+wholly inside the image circle, centres within 115 degrees, 16 spp) rendered at each size;
+--boards / --seed draw more boards of the same kind (boards that then cross the image circle's
+rim are rejected by the detector: partial boards). Beside the RMS, the median sigma_px the
+detector reports (the information its fit found in the pixels) and the ratios to the near-axis
+bin (the first with at least 20 corners).
 
 The images are a pancam_like data set rendered once per size with harness.render (cached in
 DIR/data_<size>; boards from 0 to 120 degrees zenith, 16 spp). For each image: harness.detect's
@@ -56,27 +60,68 @@ def accuracy_scene(size: int = 1024) -> dict:
     }
 
 
-def accuracy(size: int, out_dir: Path) -> str:
+def cell_geometry(truth, report):
+    """Per row of a zenith report: median (cell height px, angle between the corner's two board
+    lines deg) of the visible true corners in that bin, from the true grid (subpix.grid_axes)."""
+    import numpy as np
+
+    from . import subpix
+    z, h, ang = [], [], []
+    for _, t in truth.groupby("pose"):
+        t = t.sort_values("corner")
+        grid = t[["u", "v"]].to_numpy().reshape(t["Y"].nunique(), t["X"].nunique(), 2)
+        e_i, e_j, _, _ = D.corner_axes(grid)
+        cos = np.abs((e_i * e_j).sum(1)) / (np.linalg.norm(e_i, axis=1) * np.linalg.norm(e_j, axis=1))
+        vis = t["visible"].to_numpy() == 1
+        z.append(t["zenith_deg"].to_numpy()[vis])
+        h.append(subpix._cell_height(e_i, e_j)[vis])
+        ang.append(np.degrees(np.arccos(np.clip(cos, 0, 1)))[vis])
+    z, h, ang = map(np.concatenate, (z, h, ang))
+    out = []
+    for lo, hi in zip(report["zenith_lo"], report["zenith_hi"]):
+        sel = (z >= lo) & (z < hi)
+        out.append((float(np.median(h[sel])), float(np.median(ang[sel]))) if sel.any() else (np.nan, np.nan))
+    return out
+
+
+def accuracy(size: int, out_dir: Path, boards: int = 8, seed: int | None = None) -> str:
     """Per-bin table (markdown) of blind and seeded detection against truth; CSV + PNG in out_dir."""
     from .dataset import load_dataset
     from .detect_report import write_zenith_report, zenith_report
     from .render import render_dataset
     from .scene import load_scene
 
-    ds_dir = render_dataset(None, load_scene(accuracy_scene(size)), out_dir / f"accuracy_{size}", progress=False)
+    scene = accuracy_scene(size)
+    tag = f"accuracy_{size}"
+    if boards != 8 or seed is not None:
+        scene["poses"]["count"], scene["seed"] = boards, scene["seed"] if seed is None else seed
+        tag = f"accuracy_{size}_{boards}b_s{scene['seed']}"
+    ds_dir = render_dataset(None, load_scene(scene), out_dir / tag, progress=False)
     truth = load_dataset(ds_dir).truth
     reports = {}
     for mode in ("blind", "seeded"):
         corners, _ = D.detect_dataset(ds_dir, mode=mode, seed_offset_px=0.5, seed=3, quiet=False)
         reports[mode] = zenith_report(corners, truth)
-        write_zenith_report(reports[mode], out_dir / f"accuracy_{size}_{mode}", f"{mode} detection, {size} px, 16 spp")
+        write_zenith_report(reports[mode], out_dir / f"{tag}_{mode}", f"{mode} detection, {size} px, 16 spp")
     b, s = reports["blind"], reports["seeded"]
-    lines = [f"{size} px, 16 spp, {truth['pose'].nunique()} boards (RMS per coordinate, px)", "",
-             "| zenith (deg) | visible | blind rate | blind RMS | blind bias du, dv | seeded RMS |",
-             "|---|---|---|---|---|---|"]
+    geo = cell_geometry(truth, b)
+    lines = [f"{size} px, 16 spp, {truth['pose'].nunique()} boards, scene seed {scene['seed']} "
+             "(RMS per coordinate and median reported sigma_px, px; median true cell height, px, and angle "
+             "between the two lines of a corner, deg)", "",
+             "| zenith (deg) | visible | blind rate | blind RMS | blind bias du, dv | blind sigma_px | seeded RMS "
+             "| cell height | line angle |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for i in range(len(b)):
         lines.append(f"| {b.zenith_lo[i]:.0f}-{b.zenith_hi[i]:.0f} | {b.visible[i]} | {b.rate[i]:.2f} | "
-                     f"{b.rms_coord[i]:.3f} | {b.bias_du[i]:+.3f}, {b.bias_dv[i]:+.3f} | {s.rms_coord[i]:.3f} |")
+                     f"{b.rms_coord[i]:.3f} | {b.bias_du[i]:+.3f}, {b.bias_dv[i]:+.3f} | {b.sigma_median[i]:.3f} | "
+                     f"{s.rms_coord[i]:.3f} | {geo[i][0]:.1f} | {geo[i][1]:.0f} |")
+    upto = b["zenith_hi"] <= 120
+    ref = b[b["visible"] >= 20].iloc[0]
+    rate = b.loc[upto, "detected"].sum() / b.loc[upto, "visible"].sum()
+    lines += ["", f"To 120 degrees: blind detects {rate:.1%} of the visible corners; largest bin / near-axis bin "
+              f"({ref.zenith_lo:.0f}-{ref.zenith_hi:.0f} deg): RMS {(b.loc[upto, 'rms_coord'] / ref.rms_coord).max():.2f}x, "
+              f"reported sigma_px {(b.loc[upto, 'sigma_median'] / ref.sigma_median).max():.2f}x, "
+              f"seeded RMS {(s.loc[upto, 'rms_coord'] / s.loc[b['visible'] >= 20, 'rms_coord'].iloc[0]).max():.2f}x"]
     return "\n".join(lines)
 
 
@@ -130,12 +175,15 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "reports" / "out" / "bench_detect"))
     ap.add_argument("--accuracy", action="store_true", help="per-zenith-bin accuracy against truth instead of timings")
+    ap.add_argument("--boards", type=int, default=8, help="--accuracy: boards in the scene (default 8: the test's scene)")
+    ap.add_argument("--seed", type=int, default=None, help="--accuracy: scene seed (default: the test's, 7)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.accuracy:
-        text = "\n\n".join(accuracy(s, out) for s in args.sizes)
+        text = "\n\n".join(accuracy(s, out, args.boards, args.seed) for s in args.sizes)
         print(text)
-        lm.atomic_write_text(out / "accuracy.md", text + "\n")
+        name = "accuracy.md" if args.boards == 8 and args.seed is None else f"accuracy_{args.boards}b_s{args.seed}.md"
+        lm.atomic_write_text(out / name, text + "\n")
         return 0
     rows = [bench_size(s, args.poses, args.reps, out) for s in args.sizes]
     text = table(rows)

@@ -316,7 +316,8 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     if good.any():
         Hi = np.linalg.pinv(H[good])
         cov[good] = Hi @ B[good] @ Hi
-    sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
+    with np.errstate(invalid="ignore"):          # a negative variance (rank-deficient fit) gives NaN: not ok
+        sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
     moved = np.linalg.norm(p[:, :2] - c0, axis=1)
     contrast = np.abs(p[:, 10])
     height = _cell_height(e_i, e_j)

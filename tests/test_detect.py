@@ -5,8 +5,12 @@ The rendered check uses harness.render on a scene of this file: pancam_like at 1
 inside the image circle (asserted: the detector rejects partial boards by design), corners to
 about 124 degrees. What holds today is asserted hard; the issue's RMS target to 120 degrees is
 reached with the edge-model refinement (harness.subpix); its ratio target (no bin above 1.5x the
-near-axis bin) is not (1.58x at 1024 px, 1.63x at 2048 px) and is an xfail(strict) test, so it
-turns red the day it passes.
+near-axis bin) is not, and is an xfail(strict) test, so it turns red the day it passes: 1.58x at
+1024 px and 1.68x at 2048 px on this 8-board scene, 2.6x at both sizes on 32 boards (`python -m
+harness.bench_detect --accuracy --boards 32 --seed 11`), where the near-axis bin is better
+sampled. The errors follow the information in the pixels: the detector's own sigma_px grows
+by 2.1-2.3x over the same bins (the lens compresses the field radially: cells 20 -> 8 px high,
+a corner's lines crossing at 43 instead of 77 degrees; bench_detect --accuracy prints both).
 """
 from __future__ import annotations
 
@@ -246,6 +250,20 @@ def test_uncertainty_orders_the_errors(rendered):
     assert err[m["sigma_px"] >= hi].median() > err[m["sigma_px"] <= lo].median()
 
 
+def test_errors_match_the_reported_uncertainty_in_every_bin(rendered):
+    """The detector is at the noise of its pixels in every zenith bin, the outer field included:
+    blind RMS per coordinate within 0.7-1.5x the median reported sigma_px in every bin of at least
+    20 corners to 120 degrees (measured 0.87-1.27). So the growth of the error with zenith is the
+    images' (less information per corner where the lens compresses the board), not a bias of the
+    detector that grows there (cornerSubPix alone keeps 0.1-0.3 px errors on acute outer corners even
+    at 256 spp: a bias, see harness/subpix.py)."""
+    ds, blind, _, _ = rendered
+    zr = zenith_report(blind, ds.truth)
+    sel = zr[(zr["zenith_hi"] <= 120) & (zr["visible"] >= 20)]
+    ratio = sel["rms_coord"] / sel["sigma_median"]
+    assert ratio.between(0.7, 1.5).all(), sel.assign(ratio=ratio).to_string()
+
+
 def test_issue_target_blind_rms_to_120_degrees(rendered):
     """The issue's absolute target: blind RMS per coordinate <= 0.08 px in every bin to 120 degrees
     (measured with the edge model: 0.012-0.020 px to 100 degrees, 0.027 at 100-110, 0.030 at
@@ -256,9 +274,10 @@ def test_issue_target_blind_rms_to_120_degrees(rendered):
     assert (upto["rms_coord"] <= 0.08).all(), upto.to_string()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 ratio target not reached at 16 spp: the edge model brought "
-                   "every bin to the noise of its pixels, and the compressed outer field has fewer of them: "
-                   "110-120 deg is 1.58x the near-axis bin at 1024 px (0.030 vs 0.019 px) and 1.63x at 2048 px")
+@pytest.mark.xfail(strict=True, reason="issue 4 ratio target not reached at 16 spp: every bin is at the noise "
+                   "of its pixels (RMS tracks the reported sigma_px), and the radially compressed outer field holds "
+                   "less information per corner: 110-120 deg is 1.58x the near-axis bin at 1024 px (0.030 vs "
+                   "0.019 px) and 1.68x at 2048 px here, 2.6x on 32 boards")
 def test_issue_target_blind_rms_ratio_to_120_degrees(rendered):
     ds, blind, _, _ = rendered
     zr = zenith_report(blind, ds.truth)

@@ -104,21 +104,28 @@ def test_bloomed_corner_stays_at_the_centre_of_symmetry():
     assert abs(abs(info["bloom"][0]) - 1.5) < 0.15
 
 
-@pytest.mark.xfail(strict=True, reason="with white Gaussian noise on every pixel sigma_px overstates the scatter "
-                   "by about 1.45x (0.034 vs 0.023 px); on renders, whose noise sits on the edge pixels, it "
-                   "matches (RMS of error/sigma 0.85-1.35 per 10-degree bin, harness.bench_detect data)")
+@pytest.mark.xfail(strict=True, reason="the drawn junction (pixel box, Gaussian blur) is not exactly the model: "
+                   "with no noise at all the fit leaves 0.012 rms on the edge pixels, sits a fixed 0.011 px off "
+                   "and reports sigma 0.023 px; under white noise that offset fails the 3-standard-error bias test "
+                   "and sigma_px overstates the scatter about the mean 1.33x (0.034 vs 0.026 px): the sandwich "
+                   "counts the fixed misfit as noise. On an image that is exactly the model both hold (test "
+                   "below), and on renders sigma matches (RMS of error/sigma 0.87-1.27 per 10-degree bin)")
 def test_reported_sigma_matches_the_scatter_under_noise():
     """Gaussian pixel noise on a blurred junction, 200 draws: the RMS error per coordinate agrees
     with the reported sigma_px within 25%, and there is no bias beyond 3 standard errors."""
-    rng = np.random.default_rng(5)
     c = np.array([20.3, 19.6])
     clean = ndimage.gaussian_filter(draw_junction(c, 0.2, 0.9, 0.008, -0.012, ss=16), 0.6)
-    e_i, e_j = axes_for(0.2, 0.9, 20.0)
-    n = 200
-    imgs = clean[None] + rng.normal(0, 0.03, (n,) + clean.shape)
+    _assert_sigma_is_the_scatter(clean, c, axes_for(0.2, 0.9, 20.0))
+
+
+def _assert_sigma_is_the_scatter(clean, c, axes, n=200, noise=0.03):
+    """n draws of white noise on `clean`, each refined from c + U(-0.5, 0.5): RMS error per
+    coordinate within 25% of the median reported sigma_px, no bias beyond 3 standard errors."""
+    rng = np.random.default_rng(5)
     errs, sig = [], []
-    for im in imgs:
-        uv, s, ok, _ = S.refine_edge_model(im, c[None] + rng.uniform(-0.5, 0.5, (1, 2)), e_i, e_j)
+    for _ in range(n):
+        uv, s, ok, _ = S.refine_edge_model(clean + rng.normal(0, noise, clean.shape),
+                                           c[None] + rng.uniform(-0.5, 0.5, (1, 2)), *axes)
         assert ok[0]
         errs.append(uv[0] - c)
         sig.append(s[0])
@@ -126,6 +133,20 @@ def test_reported_sigma_matches_the_scatter_under_noise():
     rms = np.sqrt(np.mean(errs ** 2))
     assert 0.75 < rms / np.median(sig) < 1.25, (rms, np.median(sig))
     assert np.all(np.abs(errs.mean(0)) < 3 * errs.std(0) / np.sqrt(n))
+
+
+def test_reported_sigma_matches_the_scatter_when_the_image_is_the_model():
+    """White Gaussian noise on an image drawn by the model itself (curved acute junction, edge
+    width 0.8 px), 200 draws: the RMS error per coordinate agrees with the median reported sigma_px
+    within 25% (measured 0.0303 vs 0.0288 px), and no bias beyond 3 standard errors. So the sandwich
+    covariance is right where the model holds; the xfail above is the cost of a misfit."""
+    c = np.array([20.3, 19.6])
+    e_i, e_j = axes_for(0.2, 0.9, 20.0)
+    yy, xx = np.mgrid[0:41, 0:41].astype(float)
+    phi_i, phi_j = np.arctan2(e_i[0, 0], -e_i[0, 1]), np.arctan2(e_j[0, 0], -e_j[0, 1])
+    p = np.array([[c[0], c[1], phi_i, 0.008, phi_j, -0.012, 0.8, 0.1, 0.0, 0.0, 0.8, 0.0]])
+    clean = S._model(p, xx.ravel()[None], yy.ravel()[None], np.zeros((1, 2)), False)[0].reshape(41, 41)
+    _assert_sigma_is_the_scatter(clean, c, (e_i, e_j))
 
 
 def test_no_corner_is_not_fitted():
