@@ -68,6 +68,9 @@ SEEDED_MAX_MOVE = 3.0       # seeded: a corner may end at most 3x the offset (+0
 MAX_PREDICTION_OFF = 0.2    # a corner farther than this x spacing from its neighbours' prediction is re-started
 EDGE_SCORE = -0.5           # below this (after the re-start) it sits on an edge: the grid is rejected
 MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
+MAX_MISSING = 0.5           # grow finder: at most this fraction of the corners missing from the board's span
+RIM_PX = 3.0                # a missing corner placed within this many px of the image's edge (or the
+                            # image circle's rim) is outside the image: left out, not searched for
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 REPORT_COLUMNS = ["pose", "path", "ok", "n_corners", "detector", "reason"]   # reason: why not, or a note
 
@@ -227,9 +230,10 @@ def edge_links(img: np.ndarray, pts: np.ndarray, k: int = 8) -> np.ndarray:
     return pairs[np.all(strong, axis=1) & same_sign & (length > 2.0)]
 
 
-def label_grid(pts: np.ndarray, links: np.ndarray):
-    """Integer grid coordinates (n, 2) for the points reachable from the best-connected point,
-    by walking the links and keeping each point's two axis directions (NaN: not labelled)."""
+def label_grid(pts: np.ndarray, links: np.ndarray, seed: int | None = None):
+    """Integer grid coordinates (n, 2) for the points reachable from `seed` (default: the
+    best-connected point), by walking the links and keeping each point's two axis directions
+    (NaN: not labelled)."""
     n = len(pts)
     nbrs = [[] for _ in range(n)]
     for a, b in links:
@@ -239,7 +243,9 @@ def label_grid(pts: np.ndarray, links: np.ndarray):
     ij = np.full((n, 2), np.nan)
     if n == 0 or deg.max() < 2:
         return ij
-    seed = int(np.argmax(deg))
+    seed = int(np.argmax(deg)) if seed is None else int(seed)
+    if deg[seed] < 2:
+        return ij
     e = [pts[b] - pts[seed] for b in nbrs[seed]]
     ei = e[0]
     ej = min(e[1:], key=lambda v: abs(np.dot(v, ei)) / (np.linalg.norm(v) * np.linalg.norm(ei)))
@@ -268,35 +274,81 @@ def label_grid(pts: np.ndarray, links: np.ndarray):
             taken[target] = q
             along = sgn * d                                   # q's axis ax, the other from q's links
             other = ej if ax == 0 else ei
+            # q's other axis: its link most nearly perpendicular to `along`, unless that one is `along`
+            # itself (q has links along one axis only: keep the parent's other axis)
             cand = [pts[r] - pts[q] for r in nbrs[q] if r != c]
+            cosine = lambda v: abs(np.dot(v, along)) / (np.linalg.norm(v) * np.linalg.norm(along))  # noqa: E731
             if cand:
-                best = min(cand, key=lambda v: abs(np.dot(v, along)) / (np.linalg.norm(v) * np.linalg.norm(along)))
-                other = best if np.dot(best, other) > 0 else -best
+                best = min(cand, key=cosine)
+                if cosine(best) < 0.9:
+                    other = best if np.dot(best, other) > 0 else -best
             axes[q] = (along, other) if ax == 0 else (other, along)
             queue.append(q)
     return ij
 
 
-def grow_grid(img8, size):
+GROW_PIECE: dict = {}    # the grow finder's last labelled piece (corners, span): for the reason of a rejection
+
+
+def _consistent_labels(pts, links, tries: int = 8):
+    """label_grid from the best-connected points in turn, until a labelling agrees with every link
+    (each linked pair one grid step apart): a walk that took a wrong turn in a strongly sheared
+    part of the board does not, and is not used. None if no seed gives one."""
+    deg = np.bincount(links.ravel(), minlength=len(pts)) if len(links) else np.zeros(len(pts), int)
+    best = None
+    for seed in np.argsort(-deg, kind="stable")[:tries]:
+        ij = label_grid(pts, links, seed)
+        la, lb = ij[links[:, 0]], ij[links[:, 1]]
+        both = np.isfinite(la[:, 0]) & np.isfinite(lb[:, 0])
+        if not np.all(np.abs(la[both] - lb[both]).sum(1) == 1):
+            continue
+        if best is None or np.isfinite(ij[:, 0]).sum() > np.isfinite(best[:, 0]).sum():
+            best = ij
+        if np.isfinite(ij[:, 0]).sum() == len(pts):
+            break
+    return best
+
+
+def grow_grid(img8, size, valid=None):
     """Finder of last resort: saddle points linked along board edges, labelled by walking the grid.
-    Returns corners in OpenCV's order (rows of size[0]) or None."""
+    Returns corners in OpenCV's order (rows of size[0]) or None. The labelled points must span the
+    whole board (every row and column of it); up to MAX_MISSING of the corners may be missing (NaN):
+    a board that the image circle's rim cuts, see detect_blind."""
     img = img8.astype(np.float32) / 255.0
     pts, _ = saddle_candidates(img)
-    ij = label_grid(pts, edge_links(img, pts))
-    have = np.isfinite(ij[:, 0])
-    if have.sum() < size[0] * size[1]:
+    if valid is not None and len(pts):          # no corner at the image circle's rim: the board meets the
+        keep = np.ones(len(pts), bool)          # dark outside there in junctions that are not the board's
+        h, w = valid.shape
+        for a in np.arange(8) * np.pi / 4:
+            xi = np.clip(np.round(pts[:, 0] + RIM_PX * np.cos(a)), 0, w - 1).astype(int)
+            yi = np.clip(np.round(pts[:, 1] + RIM_PX * np.sin(a)), 0, h - 1).astype(int)
+            keep &= valid[yi, xi]
+        pts = pts[keep]
+    links = edge_links(img, pts)
+    GROW_PIECE.clear()
+    ij = _consistent_labels(pts, links)
+    if ij is None:
         return None
+    have = np.isfinite(ij[:, 0])
     ij = ij[have].astype(int)
     pts = pts[have]
+    if not len(ij):
+        return None
     ij -= ij.min(axis=0)
-    span = tuple(ij.max(axis=0) + 1)
+    span = tuple(int(v) for v in ij.max(axis=0) + 1)
+    GROW_PIECE.update(corners=len(ij), span=span)
+    if len(ij) < (1 - MAX_MISSING) * size[0] * size[1]:
+        return None
     if span == (size[1], size[0]):
         ij = ij[:, ::-1]
     elif span != tuple(size):
         return None
     grid = np.full((size[1], size[0], 2), np.nan)
     grid[ij[:, 1], ij[:, 0]] = pts
-    return None if np.isnan(grid).any() else grid.reshape(-1, 2)
+    # the board's whole span with some corners missing (cut off by the image circle): the span fixes
+    # the ids, detect_blind places the missing ones and keeps only those inside the image
+    missing = int(np.isnan(grid[..., 0]).sum())
+    return None if missing > MAX_MISSING * size[0] * size[1] else grid.reshape(-1, 2)
 
 
 # (name, preprocessing, finder): tried in order until one finds the whole grid
@@ -310,8 +362,10 @@ FINDERS = (
 )
 
 
-def find_grid(img8: np.ndarray, board: Board, finders=FINDERS):
+def find_grid(img8: np.ndarray, board: Board, finders=FINDERS, valid=None):
     """First finder that returns the full nx x ny grid: (grid (ny, nx, 2), name) or (None, tried).
+    The grow finder may return the board's whole span with corners missing (NaN); valid: optional
+    mask of the image circle (the grow finder ignores saddle points at its rim).
 
     OpenCV's finders are not history-free: the same image can be found or missed depending on
     which images the process searched before (measured: a render missed by findChessboardCornersSB
@@ -320,20 +374,32 @@ def find_grid(img8: np.ndarray, board: Board, finders=FINDERS):
     that has searched nothing (harness.finder_server; ISOLATE): the same image gives the same result whatever came before it."""
     if ISOLATE and finders is FINDERS:
         from . import finder_server
-        return finder_server.find(img8, board)
-    return _find_grid(img8, board, finders)
+        return finder_server.find(img8, board, valid)
+    return _find_grid(img8, board, finders, valid)
 
 
 ISOLATE = True
 
 
-def _find_grid(img8, board, finders=FINDERS):
+def _find_grid(img8, board, finders=FINDERS, valid=None):
     size = (board.nx, board.ny)
     for name, pre, finder in finders:
-        c = finder(pre(img8) if pre else img8, size)
+        x = pre(img8) if pre else img8
+        c = finder(x, size, valid) if finder is grow_grid else finder(x, size)
         if c is not None and len(c) == board.n:
             return c.reshape(board.ny, board.nx, 2), name
-    return None, "+".join(n for n, _, _ in finders)
+    tried = "+".join(n for n, _, _ in finders)
+    piece = GROW_PIECE if any(f is grow_grid for _, _, f in finders) else {}
+    if piece.get("corners", 0) >= 6:
+        a, b = piece["span"]
+        if (a <= board.nx and b <= board.ny) or (a <= board.ny and b <= board.nx):
+            tried += (f"; the largest consistent piece of a chessboard has {piece['corners']} corners spanning "
+                      f"{a} x {b} of the board's {board.nx} x {board.ny}: a partial board (cut by the image's "
+                      "edge or circle, or partly hidden), rejected: its ids would be ambiguous")
+        else:
+            tried += (f"; the grow finder's grid walk went astray ({piece['corners']} corners spanning {a} x {b}, "
+                      f"more than the board's {board.nx} x {board.ny}): ambiguous")
+    return None, tried
 
 
 # --- orientation and checks --------------------------------------------------------------------
@@ -623,31 +689,37 @@ def _empty(board, reason, detector=""):
 def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     """Find, orient, check and refine the whole board with no prior knowledge of the corners
     (valid: optional mask of the pixels inside the image circle, for the subpixel fit)."""
-    grid, name = find_grid(to_uint8(img), board)
+    grid, name = find_grid(to_uint8(img), board, valid=valid)
     if grid is None:
         return _empty(board, f"no board of {board.nx} x {board.ny} inner corners found (tried {name})")
     try:
-        grid, note = orient_grid(img, grid, board)
+        grid, absent = place_missing(img, grid, valid)
+        oriented, note = orient_grid(img, grid, board)
+        absent = _same_flip(grid, oriented, absent)
+        grid = oriented
         check_rows(grid)
     except ImageError as exc:
         return _empty(board, str(exc), name)
-    uv, sigma, fitted = refine_grid(img, grid, valid)
+    uv, sigma, fitted = refine_grid(img, np.where(absent[..., None], np.nan, grid), valid)
     uv, sigma, fitted = _repair_edge_points(img, uv.reshape(grid.shape), sigma, fitted, valid)
     try:                                   # the refined grid must still be a clean board
-        refined = uv.reshape(grid.shape)
+        refined = np.where(absent[..., None], grid, uv.reshape(grid.shape))
         if not np.all(grid_handedness(refined) == HANDEDNESS):
             raise ImageError("subpixel refinement folded the grid: ambiguous detection")
         check_rows(refined)
-        bad = np.nonzero(~_is_x_junction(img, refined, EDGE_SCORE).ravel())[0]
+        bad = np.nonzero(~_is_x_junction(img, refined, EDGE_SCORE).ravel() & ~absent.ravel())[0]
         if len(bad):
             raise ImageError(f"{len(bad)} refined corners lie on a straight edge, not a corner (first: id "
                              f"{bad[0]}): partial or ambiguous detection")
     except ImageError as exc:
         return _empty(board, str(exc), name)
     notes = [] if note == "parity" else [note]
-    if not fitted.all():                   # not a clean X junction (cut square, glare): no position to trust
-        uv[~fitted], sigma[~fitted] = np.nan, np.nan
-        notes.append(f"{int((~fitted).sum())} corners dropped: the edge model did not fit them")
+    if absent.any():
+        notes.append(f"{int(absent.sum())} corners outside the image (circle): the board is cut by its edge")
+    unfit = ~fitted & ~absent.ravel()
+    uv[~fitted], sigma[~fitted] = np.nan, np.nan
+    if unfit.any():                        # not a clean X junction (cut square, glare): no position to trust
+        notes.append(f"{int(unfit.sum())} corners dropped: the edge model did not fit them")
     wild = _uncertain(sigma)
     if wild.any():
         uv[wild], sigma[wild] = np.nan, np.nan
@@ -655,6 +727,72 @@ def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     if not fitted.any():
         return _empty(board, "no corner could be fitted by the edge model", name)
     return ImageResult(uv, sigma, f"{name}+subpix", "", "; ".join(notes))
+
+
+def place_missing(img: np.ndarray, grid: np.ndarray, valid=None):
+    """Place the corners a finder left out (NaN; only the grow finder does, on a board whose span
+    it found whole) by extrapolating along the grid from their neighbours, again and again.
+    Returns (grid with every corner placed, absent (ny, nx) bool): the corners that lie outside the
+    image, or within RIM_PX of its edge or of the image circle's rim (valid mask), are absent: they
+    are not searched for and not reported (also those a finder returned there: findChessboardCornersSB
+    extrapolates a board's corners past the rim). A placed corner inside the image is a corner the
+    finder missed: it is refined from its placement like any other. ImageError if a corner cannot
+    be placed."""
+    holes = ~np.isfinite(grid).all(-1)
+    g = grid.copy()
+    for _ in range(sum(g.shape[:2])):
+        todo = ~np.isfinite(g).all(-1)
+        if not todo.any():
+            break
+        pred = _predict_any(g)
+        can = todo & np.isfinite(pred).all(-1)
+        if not can.any():
+            break
+        g[can] = pred[can]
+    if not np.isfinite(g).all():
+        raise ImageError(f"{int(holes.sum())} corners missing from the grid and some cannot be placed: "
+                         "partial detection")
+    h, w = img.shape[:2]
+    x, y = g[..., 0], g[..., 1]
+    out = ~((x >= RIM_PX) & (y >= RIM_PX) & (x <= w - 1 - RIM_PX) & (y <= h - 1 - RIM_PX))
+    if valid is not None:                       # the rim within RIM_PX: the mask at 8 points around it
+        for a in np.arange(8) * np.pi / 4:
+            xi = np.clip(np.round(x + RIM_PX * np.cos(a)), 0, w - 1).astype(int)
+            yi = np.clip(np.round(y + RIM_PX * np.sin(a)), 0, h - 1).astype(int)
+            out |= ~valid[yi, xi]
+    return g, out
+
+
+def _predict_any(g):
+    """Each corner extrapolated (or interpolated) from its neighbours along either grid axis, using
+    whichever pair exists: the mean of the predictions that exist (NaN where none does)."""
+    preds = []
+    for axis in (0, 1):
+        a = np.moveaxis(g, axis, 0)
+        n = len(a)
+        for k1, k2 in ((1, 2), (-1, -2)):           # 2 p[k+k1] - p[k+k2]: from one side
+            p = np.full_like(a, np.nan)
+            lo, hi = max(0, -min(k1, k2)), n - max(0, max(k1, k2))
+            if hi > lo:
+                p[lo:hi] = 2 * a[lo + k1:hi + k1] - a[lo + k2:hi + k2]
+            preds.append(np.moveaxis(p, 0, axis))
+        p = np.full_like(a, np.nan)                 # midpoint of both neighbours
+        p[1:-1] = 0.5 * (a[:-2] + a[2:])
+        preds.append(np.moveaxis(p, 0, axis))
+    P = np.stack(preds)
+    ok = np.isfinite(P).all(-1)
+    cnt = ok.sum(0)
+    mean = np.where(ok[..., None], P, 0.0).sum(0) / np.maximum(cnt, 1)[..., None]
+    return np.where((cnt > 0)[..., None], mean, np.nan)
+
+
+def _same_flip(before, after, mask):
+    """Apply to `mask` the flip (none, mirror along i, half-turn, or both) that orient_grid applied to
+    `before` to give `after`."""
+    for f in (lambda a: a, lambda a: a[:, ::-1], lambda a: a[::-1, ::-1], lambda a: a[::-1, :]):
+        if np.array_equal(f(before), after):
+            return np.ascontiguousarray(f(mask))
+    raise ImageError("internal: orientation of the grid not recognised")
 
 
 def _uncertain(sigma: np.ndarray) -> np.ndarray:
@@ -671,7 +809,11 @@ def _is_x_junction(img, grid, threshold=None):
     """(ny, nx) mask: the point looks like a chessboard corner (point-symmetric ring, see
     x_junction_score) at the given score threshold (MIN_X_SCORE by default)."""
     scale = local_scale(grid).ravel()
-    corr, _ = x_junction_score(img, grid.reshape(-1, 2), np.maximum(0.3 * scale, 1.5))
+    pts = grid.reshape(-1, 2)
+    have = np.isfinite(pts).all(-1) & np.isfinite(scale)
+    corr = np.full(len(pts), -1.0)                  # an absent corner is no X junction
+    if have.any():
+        corr[have] = x_junction_score(img, pts[have], np.maximum(0.3 * scale[have], 1.5))[0]
     return (corr > (MIN_X_SCORE if threshold is None else threshold)).reshape(grid.shape[:2])
 
 
@@ -695,7 +837,8 @@ def _repair_edge_points(img, grid, sigma, fitted, valid=None):
     re-started from their neighbours' prediction and refined again; the better X junction is kept."""
     start = predict_from_neighbours(grid).reshape(-1, 2)
     off = np.linalg.norm(grid.reshape(-1, 2) - start, axis=-1) > MAX_PREDICTION_OFF * neighbour_spacing(grid).ravel()
-    bad = ~_is_x_junction(img, grid) | off.reshape(grid.shape[:2])
+    have = np.isfinite(grid).all(-1) & np.isfinite(start).all(-1).reshape(grid.shape[:2])
+    bad = (~_is_x_junction(img, grid) | off.reshape(grid.shape[:2])) & have     # absent corners stay absent
     if not bad.any():
         return grid.reshape(-1, 2), sigma, fitted
     win = grid_windows(grid)

@@ -62,11 +62,11 @@ def _server():
     return _SERVER
 
 
-def find(img8, board):
-    """detect._find_grid(img8, board) run in a fresh child of the server: (grid or None, name)."""
+def find(img8, board, valid=None):
+    """detect._find_grid(img8, board, valid=valid) run in a fresh child of the server: (grid or None, name)."""
     srv = _server()
     try:
-        _send(srv.stdin, (img8, board))
+        _send(srv.stdin, (img8, board, valid))
         status, value = _recv(srv.stdout)
     except (EOFError, BrokenPipeError, OSError) as exc:
         _stop()
@@ -87,7 +87,8 @@ def serve(inp, out) -> None:
         if pid == 0:                                # child: search, answer, exit
             try:
                 try:
-                    reply = ("ok", detect._find_grid(*request))
+                    img8, board, valid = request
+                    reply = ("ok", detect._find_grid(img8, board, valid=valid))
                 except Exception as exc:            # noqa: BLE001 - reported to the caller
                     reply = ("error", f"{type(exc).__name__}: {exc}")
                 _send(out, reply)

@@ -286,21 +286,29 @@ def test_issue_target_blind_rms_ratio_to_120_degrees(rendered):
     assert (upto["rms_coord"] <= 1.5 * ref).all()
 
 
-def test_finders_do_not_depend_on_the_images_searched_before(tmp_path_factory):
+@pytest.fixture(scope="module")
+def many_boards(tmp_path_factory):
+    """The accuracy scene's kind with 32 boards (seed 11) at 1024 px: some boards cross the image
+    circle's rim. Rendered only (about 20 s)."""
+    pytest.importorskip("mitsuba")
+    from harness.dataset import load_dataset
+    from harness.render import render_dataset
+    from harness.scene import load_scene
+
+    d = accuracy_scene(1024)
+    d["poses"]["count"], d["seed"] = 32, 11
+    return load_dataset(render_dataset(None, load_scene(d), tmp_path_factory.mktemp("many_ds"), progress=False))
+
+
+def test_finders_do_not_depend_on_the_images_searched_before(many_boards):
     """OpenCV's findChessboardCornersSB keeps state between calls in one process (measured with
     opencv 5.1: image 19 of this scene, a fully visible board at 85-134 degrees, is missed when
     images 0-18 were searched before it in the same process and found when searched alone). With the
     finders run in a fresh process per image (harness.finder_server) the result is the same either
     way, and the board is found."""
-    pytest.importorskip("mitsuba")
-    from harness.dataset import load_dataset
-    from harness.render import render_dataset
     from harness import finder_server
-    from harness.scene import load_scene
 
-    d = accuracy_scene(1024)
-    d["poses"]["count"], d["seed"] = 32, 11
-    ds = load_dataset(render_dataset(None, load_scene(d), tmp_path_factory.mktemp("history_ds"), progress=False))
+    ds = many_boards
     board = D._scene_board(ds.scene)
     paths = list(ds.image_paths)
     for p in paths[:19]:
@@ -310,3 +318,32 @@ def test_finders_do_not_depend_on_the_images_searched_before(tmp_path_factory):
     assert alone[0] is not None, alone[1]
     assert after[1] == alone[1], f"after 19 other images: {after[1]}; alone: {alone[1]}"
     np.testing.assert_array_equal(after[0], alone[0])
+
+
+def _blind_one(ds, pose):
+    board = D._scene_board(ds.scene)
+    return D.detect_blind(D.read_image(ds.image_paths[pose]), board, D.image_circle_mask(ds.lens))
+
+
+def test_a_board_cut_by_the_image_circle_keeps_its_ids(many_boards):
+    """Pose 2 reaches 135.5 degrees: one corner lies past the image circle. Its visible part spans
+    the whole board, so the ids are fixed: every visible corner is found with the truth's id (within
+    0.15 px of it), the one outside is left out and the note says so."""
+    ds = many_boards
+    res = _blind_one(ds, 2)
+    t = ds.truth[ds.truth["pose"] == 2].sort_values("corner")
+    vis = t["visible"].to_numpy() == 1
+    got = np.isfinite(res.uv[:, 0])
+    assert res.ok and vis.sum() == 53, (res.reason, vis.sum())
+    assert got.sum() >= 0.95 * vis.sum() and not (got & ~vis).any(), res.note
+    err = np.hypot(*(res.uv[got] - t[["u", "v"]].to_numpy()[got]).T)
+    assert err.max() < 0.15, err.max()
+    assert "outside the image" in res.note
+
+
+def test_a_partial_board_is_rejected_with_its_reason(many_boards):
+    """Pose 6 crosses the rim at 136.8 degrees; its grid cannot be labelled to the board's span:
+    rejected, with a reason that says what was found, never silently given wrong ids."""
+    res = _blind_one(many_boards, 6)
+    assert not res.ok
+    assert "partial board" in res.reason or "ambiguous" in res.reason, res.reason
