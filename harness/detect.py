@@ -69,8 +69,8 @@ MAX_PREDICTION_OFF = 0.2    # a corner farther than this x spacing from its neig
 EDGE_SCORE = -0.5           # below this (after the re-start) it sits on an edge: the grid is rejected
 MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
 MAX_MISSING = 0.5           # grow finder: at most this fraction of the corners missing from the board's span
-RIM_PX = 3.0                # a missing corner placed within this many px of the image's edge (or the
-                            # image circle's rim) is outside the image: left out, not searched for
+RIM_PX = 3.0                # a corner within this many px of the image's edge (or the image circle's
+                            # rim) is outside the image: left out, not searched for (see place_missing)
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 REPORT_COLUMNS = ["pose", "path", "ok", "n_corners", "detector", "reason"]   # reason: why not, or a note
 
@@ -317,13 +317,7 @@ def grow_grid(img8, size, valid=None):
     img = img8.astype(np.float32) / 255.0
     pts, _ = saddle_candidates(img)
     if valid is not None and len(pts):          # no corner at the image circle's rim: the board meets the
-        keep = np.ones(len(pts), bool)          # dark outside there in junctions that are not the board's
-        h, w = valid.shape
-        for a in np.arange(8) * np.pi / 4:
-            xi = np.clip(np.round(pts[:, 0] + RIM_PX * np.cos(a)), 0, w - 1).astype(int)
-            yi = np.clip(np.round(pts[:, 1] + RIM_PX * np.sin(a)), 0, h - 1).astype(int)
-            keep &= valid[yi, xi]
-        pts = pts[keep]
+        pts = pts[~near_rim(pts, valid)]        # dark outside there in junctions that are not the board's
     links = edge_links(img, pts)
     GROW_PIECE.clear()
     ij = _consistent_labels(pts, links)
@@ -755,12 +749,21 @@ def place_missing(img: np.ndarray, grid: np.ndarray, valid=None):
     h, w = img.shape[:2]
     x, y = g[..., 0], g[..., 1]
     out = ~((x >= RIM_PX) & (y >= RIM_PX) & (x <= w - 1 - RIM_PX) & (y <= h - 1 - RIM_PX))
-    if valid is not None:                       # the rim within RIM_PX: the mask at 8 points around it
-        for a in np.arange(8) * np.pi / 4:
-            xi = np.clip(np.round(x + RIM_PX * np.cos(a)), 0, w - 1).astype(int)
-            yi = np.clip(np.round(y + RIM_PX * np.sin(a)), 0, h - 1).astype(int)
-            out |= ~valid[yi, xi]
+    if valid is not None:
+        out |= near_rim(g.reshape(-1, 2), valid).reshape(out.shape)
     return g, out
+
+
+def near_rim(pts: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(n,) bool: the image circle's rim (valid False) lies within RIM_PX of the point, judged by
+    the mask at the point's 8 neighbours at that distance."""
+    h, w = valid.shape
+    near = np.zeros(len(pts), bool)
+    for a in np.arange(8) * np.pi / 4:
+        xi = np.clip(np.round(pts[:, 0] + RIM_PX * np.cos(a)), 0, w - 1).astype(int)
+        yi = np.clip(np.round(pts[:, 1] + RIM_PX * np.sin(a)), 0, h - 1).astype(int)
+        near |= ~valid[yi, xi]
+    return near
 
 
 def _predict_any(g):

@@ -2,11 +2,11 @@
 
 The rendered check uses harness.render on a scene of this file: pancam_like at 1024 px
 (image_scale 0.5), 16 spp, 8 boards whose centres lie within 115 degrees, every board wholly
-inside the image circle (asserted: the detector rejects partial boards by design), corners to
+inside the image circle (asserted; boards cut by its rim: the 32-board scene below), corners to
 about 124 degrees. What holds today is asserted hard; the issue's RMS target to 120 degrees is
 reached with the edge-model refinement (harness.subpix); its ratio target (no bin above 1.5x the
 near-axis bin) is not, and is an xfail(strict) test, so it turns red the day it passes: 1.58x at
-1024 px and 1.68x at 2048 px on this 8-board scene, 2.6x at both sizes on 32 boards (`python -m
+1024 px and 1.68x at 2048 px on this 8-board scene, 2.50x and 2.56x on 32 boards (`python -m
 harness.bench_detect --accuracy --boards 32 --seed 11`), where the near-axis bin is better
 sampled. The errors follow the information in the pixels: the detector's own sigma_px grows
 by 2.1-2.3x over the same bins (the lens compresses the field radially: cells 20 -> 8 px high,
@@ -277,7 +277,7 @@ def test_issue_target_blind_rms_to_120_degrees(rendered):
 @pytest.mark.xfail(strict=True, reason="issue 4 ratio target not reached at 16 spp: every bin is at the noise "
                    "of its pixels (RMS tracks the reported sigma_px), and the radially compressed outer field holds "
                    "less information per corner: 110-120 deg is 1.58x the near-axis bin at 1024 px (0.030 vs "
-                   "0.019 px) and 1.68x at 2048 px here, 2.6x on 32 boards")
+                   "0.019 px) and 1.68x at 2048 px here, 2.50x and 2.56x on 32 boards")
 def test_issue_target_blind_rms_ratio_to_120_degrees(rendered):
     ds, blind, _, _ = rendered
     zr = zenith_report(blind, ds.truth)
