@@ -70,7 +70,7 @@ EDGE_SCORE = -0.5           # below this (after the re-start) it sits on an edge
 MAX_BEND = 0.8              # largest second difference along a row, as a fraction of the spacing
 MAX_MISSING = 0.5           # grow finder: at most this fraction of the corners missing from the board's span
 RIM_PX = 3.0                # a corner within this many px of the image's edge (or the image circle's
-                            # rim) is outside the image: left out, not searched for (see place_missing)
+                            # rim) is outside the image: left out, not searched for (see outside_image)
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 REPORT_COLUMNS = ["pose", "path", "ok", "n_corners", "detector", "reason"]   # reason: why not, or a note
 
@@ -687,10 +687,8 @@ def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     if grid is None:
         return _empty(board, f"no board of {board.nx} x {board.ny} inner corners found (tried {name})")
     try:
-        grid, absent = place_missing(img, grid, valid)
-        oriented, note = orient_grid(img, grid, board)
-        absent = _same_flip(grid, oriented, absent)
-        grid = oriented
+        grid, note = orient_grid(img, place_missing(grid), board)
+        absent = outside_image(grid, img.shape, valid)
         check_rows(grid)
     except ImageError as exc:
         return _empty(board, str(exc), name)
@@ -723,15 +721,12 @@ def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     return ImageResult(uv, sigma, f"{name}+subpix", "", "; ".join(notes))
 
 
-def place_missing(img: np.ndarray, grid: np.ndarray, valid=None):
+def place_missing(grid: np.ndarray) -> np.ndarray:
     """Place the corners a finder left out (NaN; only the grow finder does, on a board whose span
-    it found whole) by extrapolating along the grid from their neighbours, again and again.
-    Returns (grid with every corner placed, absent (ny, nx) bool): the corners that lie outside the
-    image, or within RIM_PX of its edge or of the image circle's rim (valid mask), are absent: they
-    are not searched for and not reported (also those a finder returned there: findChessboardCornersSB
-    extrapolates a board's corners past the rim). A placed corner inside the image is a corner the
-    finder missed: it is refined from its placement like any other. ImageError if a corner cannot
-    be placed."""
+    it found whole) by extrapolating along the grid from their neighbours, again and again: the
+    grid with every corner placed. A placed corner inside the image is a corner the finder missed:
+    it is refined from its placement like any other (see outside_image for the others).
+    ImageError if a corner cannot be placed."""
     holes = ~np.isfinite(grid).all(-1)
     g = grid.copy()
     for _ in range(sum(g.shape[:2])):
@@ -746,12 +741,20 @@ def place_missing(img: np.ndarray, grid: np.ndarray, valid=None):
     if not np.isfinite(g).all():
         raise ImageError(f"{int(holes.sum())} corners missing from the grid and some cannot be placed: "
                          "partial detection")
-    h, w = img.shape[:2]
-    x, y = g[..., 0], g[..., 1]
+    return g
+
+
+def outside_image(grid: np.ndarray, shape, valid=None) -> np.ndarray:
+    """(ny, nx) bool: the corners that lie outside the image, or within RIM_PX of its edge or of the
+    image circle's rim (valid mask). They are absent: not searched for and not reported (placed
+    corners past the rim, and those a finder returned there: findChessboardCornersSB extrapolates a
+    board's corners past the rim)."""
+    h, w = shape[:2]
+    x, y = grid[..., 0], grid[..., 1]
     out = ~((x >= RIM_PX) & (y >= RIM_PX) & (x <= w - 1 - RIM_PX) & (y <= h - 1 - RIM_PX))
     if valid is not None:
-        out |= near_rim(g.reshape(-1, 2), valid).reshape(out.shape)
-    return g, out
+        out |= near_rim(grid.reshape(-1, 2), valid).reshape(out.shape)
+    return out
 
 
 def near_rim(pts: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -787,15 +790,6 @@ def _predict_any(g):
     cnt = ok.sum(0)
     mean = np.where(ok[..., None], P, 0.0).sum(0) / np.maximum(cnt, 1)[..., None]
     return np.where((cnt > 0)[..., None], mean, np.nan)
-
-
-def _same_flip(before, after, mask):
-    """Apply to `mask` the flip (none, mirror along i, half-turn, or both) that orient_grid applied to
-    `before` to give `after`."""
-    for f in (lambda a: a, lambda a: a[:, ::-1], lambda a: a[::-1, ::-1], lambda a: a[::-1, :]):
-        if np.array_equal(f(before), after):
-            return np.ascontiguousarray(f(mask))
-    raise ImageError("internal: orientation of the grid not recognised")
 
 
 def _uncertain(sigma: np.ndarray) -> np.ndarray:
