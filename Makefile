@@ -23,16 +23,16 @@ synth-bench: $(STAMP)
 	.venv/bin/hhcal bench
 
 bench-models: $(STAMP)
-	$(PY) -m harness.bench_models
+	$(PY) -m benchmarks.bench_models
 
 bench-render: $(STAMP)
-	$(PY) -m harness.bench_render
+	$(PY) -m benchmarks.bench_render
 
 bench-detect: $(STAMP)
-	$(PY) -m harness.bench_detect
+	$(PY) -m benchmarks.bench_detect
 
 bench-calib: $(STAMP)
-	$(PY) -m harness.bench_calib
+	$(PY) -m benchmarks.bench_calib
 
 ablation: $(STAMP)
 	.venv/bin/hhcal ablate --sweep scenes/ablation_default.toml --out reports/out/ablation

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from lens_models import HhcalError
+from common.errors import HhcalError
 
-from .tables import CORNER_COLUMNS
+from common.tables import CORNER_COLUMNS
 
 MODELS = ("ocam", "ame", "kb", "pinhole")
 MIN_VIEWS = 3

@@ -14,7 +14,7 @@ from .api import calibrate
 from .checks import MODELS
 from .result import write_result
 from .solver import LOSSES
-from .tables import read_corners
+from common.tables import read_corners
 
 
 def add_arguments(p):

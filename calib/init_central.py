@@ -20,7 +20,7 @@ import numpy as np
 
 from lens_models.poly import horner
 
-from .geometry import matrix_to_rodrigues
+from common.rotations import matrix_to_rodrigues
 
 
 @dataclass

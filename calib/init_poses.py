@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import matrix_to_rodrigues, skew
+from common.rotations import matrix_to_rodrigues, skew
 from .init_central import _view_sums, _view_total
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from .geometry import transform
 from .solver import ArrowJacobian
-from .tables import rodrigues_to_matrix
+from common.rotations import rodrigues_to_matrix
 
 BOARD_NAMES = ("board_sy", "board_shear")     # trailing intrinsics of a board_affine problem
 

@@ -16,7 +16,7 @@ import lens_models as lm
 from .checks import CalibError, check_determined
 from .problem import BundleProblem, Observations
 from .solver import covariance
-from .tables import CORNER_COLUMNS, POSE_COLUMNS, read_corners, read_poses, write_table
+from common.tables import CORNER_COLUMNS, POSE_COLUMNS, read_corners, read_poses, write_table
 
 
 @dataclass

@@ -13,8 +13,8 @@ import pandas as pd
 
 import lens_models as lm
 
-from .geometry import matrix_to_rodrigues
-from .tables import POSE_COLUMNS, board_to_camera
+from common.rotations import matrix_to_rodrigues
+from common.tables import POSE_COLUMNS, board_to_camera
 
 
 def board_points(inner=(9, 6), square_mm=100.0) -> np.ndarray:

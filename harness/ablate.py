@@ -92,13 +92,13 @@ import tomllib
 import traceback
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 import lens_models as lm
-from harness.pipeline import _json_default
-from lens_models import HhcalError
-from lens_models.errors import read_text
+from common.atomic import atomic_write_text
+from common.jsonfile import json_default
+from common.errors import HhcalError
+from common.errors import read_text
 
 CELL_VERSION = 1            # bump when a change alters what a cell computes: invalidates every cell id
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -384,7 +384,7 @@ def _log_split(lo: float, hi: float) -> list:
 def _load_base_scene(sweep: Sweep) -> dict:
     if isinstance(sweep.scene, dict):
         return copy.deepcopy(sweep.scene)
-    from harness.scene import load_scene
+    from scenes.scene import load_scene
 
     return load_scene(sweep.scene).to_dict()
 
@@ -470,7 +470,7 @@ def _effective(levels: dict, study: dict, scene: dict) -> dict:
 
 
 def _canonical(obj) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=json_default)
 
 
 def cell_id(study: dict, observed=None) -> str:
@@ -485,7 +485,7 @@ def observed_truth(study: dict):
     """The truth lens the corners see: the study's (or the scene's) lens, shift-scaled, scaled as the
     scene renders it (exactly what harness.pipeline.run_study uses)."""
     from harness.pipeline import StudyConfig, truth_lens
-    from harness.scene import load_scene
+    from scenes.scene import load_scene
 
     scene = load_scene(study["scene"])
     return scene.lens_for_render(truth_lens(StudyConfig(**_study_kwargs(study)), scene))
@@ -501,7 +501,7 @@ def make_study(sweep: Sweep, allv: dict, seed: int, base_scene: dict) -> dict:
     """(StudyConfig fields as a plain dict, the observed truth lens) of one cell; validated here,
     before any work."""
     from harness.pipeline import ConfigError, StudyConfig, scene_dict, truth_lens
-    from harness.scene import Scene, SceneError
+    from scenes.scene import Scene, SceneError
 
     defaults = StudyConfig()
     lens = _resolve_file(allv["lens"], Path(sweep.folder)) if "lens" in allv else defaults.lens
@@ -595,10 +595,10 @@ def _record(cell_dir: Path, outcome) -> None:
     status = outcome[0]
     if status == "ok":
         if not is_done(cell_dir):
-            lm.atomic_write_text(cell_dir / SUMMARY, json.dumps(outcome[1], indent=2) + "\n")
+            atomic_write_text(cell_dir / SUMMARY, json.dumps(outcome[1], indent=2) + "\n")
         (cell_dir / "error.txt").unlink(missing_ok=True)
     else:
-        lm.atomic_write_text(cell_dir / "error.txt", f"{outcome[1]}\n\n{outcome[2]}")
+        atomic_write_text(cell_dir / "error.txt", f"{outcome[1]}\n\n{outcome[2]}")
 
 
 # --- executors ------------------------------------------------------------------------------------
@@ -730,7 +730,7 @@ def run_sweep(sweep: Sweep | str | Path, out_dir, *, workers: int | None = None,
     for c in todo:
         d = cells_dir / c.id
         d.mkdir(parents=True, exist_ok=True)
-        lm.atomic_write_text(d / "cell.json", json.dumps(cell_record(c), indent=2, default=_json_default) + "\n")
+        atomic_write_text(d / "cell.json", json.dumps(cell_record(c), indent=2, default=json_default) + "\n")
         tasks.append((c, d))
     failed = []
 
@@ -782,7 +782,7 @@ def write_plan(sweep: Sweep, cells: list, out: Path) -> None:
     rows = [{"part": c.part, "cell_id": c.id, "seed": c.seed, **{k: _fmt_level(v) for k, v in c.levels.items()}}
             for c in cells]
     out.mkdir(parents=True, exist_ok=True)
-    lm.atomic_write_text(out / "plan.csv", pd.DataFrame(rows).to_csv(index=False))
+    atomic_write_text(out / "plan.csv", pd.DataFrame(rows).to_csv(index=False))
 
 
 # --- results -----------------------------------------------------------------------------------------
@@ -875,8 +875,8 @@ def write_results(sweep: Sweep, cells: list, out: Path) -> pd.DataFrame:
     cols = list(dict.fromkeys(k for r in rows for k in r))
     df = pd.DataFrame(rows, columns=cols or ["part", "cell_id", "seed", *FACTORS])
     out.mkdir(parents=True, exist_ok=True)
-    lm.atomic_write_text(out / "results.csv", df.to_csv(index=False))
-    lm.atomic_write_text(out / "timings.csv", pd.DataFrame(times).to_csv(index=False))
+    atomic_write_text(out / "results.csv", df.to_csv(index=False))
+    atomic_write_text(out / "timings.csv", pd.DataFrame(times).to_csv(index=False))
     return df
 
 

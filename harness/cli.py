@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from lens_models import HhcalError
+from common.errors import HhcalError
 
 # subcommand -> (module, one-line help); a module that is not importable is not offered
 STAGES = {

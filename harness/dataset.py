@@ -18,9 +18,9 @@ import numpy as np
 import pandas as pd
 
 import lens_models as lm
-from lens_models import HhcalError
+from common.errors import HhcalError
 
-from .scene import Scene, load_scene
+from scenes.scene import Scene, load_scene
 
 
 class DatasetError(HhcalError):
@@ -102,7 +102,7 @@ class Dataset:
 
 def load_dataset(path) -> Dataset:
     """Open a complete data set folder (SPEC 5); images are the EXRs, in pose order."""
-    from calib.tables import read_corners, read_poses
+    from common.tables import read_corners, read_poses
 
     path = Path(path)
     if not path.is_dir():

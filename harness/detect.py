@@ -12,7 +12,7 @@ Two modes:
 Ids are those of the board frame (fixed for the project): inner corners nx along X, ny along
 Y, id k = j*nx + i at (i*s, j*s, 0); the square diagonally before corner 0 is black; a
 one-square white border surrounds the squares. The board's +z axis points away from the
-camera (OpenCV's convention: a frontal board has R = I; harness.scene poses it so), so the
+camera (OpenCV's convention: a frontal board has R = I; scenes.poses poses it so), so the
 image of the board frame is right-handed in (u, v): cross(dP/di, dP/dj) > 0 everywhere, past
 90 degrees too, since every lens here maps directions to the image without a mirror. A found
 grid is oriented in two steps: (1) mirror its i axis if its handedness is wrong; (2) choose
@@ -48,8 +48,8 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage
 
-from calib.tables import CORNER_COLUMNS, write_table
-from lens_models import HhcalError
+from common.tables import CORNER_COLUMNS, write_table
+from common.errors import HhcalError
 
 from . import subpix
 

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from calib.tables import write_table
-from lens_models import HhcalError, atomic_path
+from common.tables import write_table
+from common.atomic import atomic_path
+from common.errors import HhcalError
 
 REPORT_COLUMNS = ["zenith_lo", "zenith_hi", "visible", "detected", "rate", "rms_coord", "rms_du", "rms_dv",
                   "bias_du", "bias_dv", "max_err", "sigma_median"]

@@ -46,8 +46,10 @@ import numpy as np
 import pandas as pd
 
 import lens_models as lm
-from calib.tables import write_table
-from lens_models.errors import read_text
+from common.atomic import atomic_write_text
+from common.jsonfile import json_default
+from common.tables import write_table
+from common.errors import read_text
 
 CONFIG_KEYS = {"lens", "scene", "models", "central_order", "corners", "compare_seeded", "noise_px",
                "held_out_every", "shift_scale", "outlier_sigma", "scene_overrides", "calib", "report", "seed"}
@@ -207,7 +209,8 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
 
     return_results: also return {model: calib.CalibResult} (with covariances), for checks."""
     from harness.render import truth_table
-    from harness.scene import generate_poses, load_scene
+    from scenes.poses import generate_poses
+    from scenes.scene import load_scene
     from reports.report import write_report
 
     import calib
@@ -298,7 +301,7 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     summary["detector"] = detector
     summary["outliers"] = outliers
     summary["study"] = dataclasses.asdict(cfg) | {"scene": scene.to_dict(), "lens": lens.name}
-    lm.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_json_default) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=json_default) + "\n")
     return (summary, fitted) if return_results else summary
 
 
@@ -346,15 +349,3 @@ def _rms_against(corners, truth) -> float:
     m = corners.merge(truth[["pose", "corner", "u", "v"]], on=["pose", "corner"], suffixes=("", "_true"))
     du, dv = m["u"] - m["u_true"], m["v"] - m["v_true"]
     return float(np.sqrt(np.mean(du ** 2 + dv ** 2) / 2)) if len(m) else float("nan")
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -6,7 +6,7 @@
 writes into the folder
 
     lens.toml, scene.toml       the truth lens as rendered (image_scale applied) and the scene
-    poses.csv                   board -> camera poses (calib.tables layout)
+    poses.csv                   board -> camera poses (common.tables layout)
     images/pose_000.exr         linear float render (OpenEXR, one channel Y); pose_000.png 8-bit preview
     truth.csv                   every corner of every pose: pose, corner, X, Y, Z, u, v, zenith_deg,
                                 rho_px, visible, in_sensor (u, v float64 from lens_models.project;
@@ -37,10 +37,12 @@ import numpy as np
 import pandas as pd
 
 import lens_models as lm
-from lens_models import HhcalError, atomic_path, atomic_write_text
+from common.atomic import atomic_path, atomic_write_text
+from common.errors import HhcalError
 
 from . import sensor as hs
-from .scene import Scene, corner_visibility, generate_poses, load_scene
+from scenes.scene import Scene, load_scene
+from scenes.poses import corner_visibility, generate_poses
 
 RENDER_VERSION = 1      # bump when a change alters rendered pixels or truth: invalidates caches
 MANIFEST = "manifest.json"
@@ -141,7 +143,7 @@ def write_png(path, img: np.ndarray) -> None:
 
 def truth_table(lens, scene: Scene, poses: pd.DataFrame) -> pd.DataFrame:
     """Every corner of every pose with its exact projection, zenith, radius and visibility."""
-    from calib.tables import rodrigues_to_matrix
+    from common.rotations import rodrigues_to_matrix
 
     R = rodrigues_to_matrix(poses[["rx", "ry", "rz"]].to_numpy())
     t = poses[["tx", "ty", "tz"]].to_numpy()
@@ -250,7 +252,8 @@ def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool =
     _clear(out_dir)
     atomic_write_text(out_dir / "lens.toml", lm.dumps(lens))
     atomic_write_text(out_dir / "scene.toml", scene.to_toml())
-    from calib.tables import rodrigues_to_matrix, write_table
+    from common.tables import write_table
+    from common.rotations import rodrigues_to_matrix
 
     write_table(poses, out_dir / "poses.csv")
     write_table(truth, out_dir / "truth.csv")

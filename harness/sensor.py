@@ -22,7 +22,7 @@ import itertools
 
 import numpy as np
 
-from lens_models import HhcalError
+from common.errors import HhcalError
 
 PLUGIN = "hhcal_lens"
 _LENSES: dict[str, object] = {}   # lens_key -> model: Mitsuba Properties cannot carry Python objects

@@ -8,7 +8,6 @@
 """
 from . import ame, kb, ocam, pinhole, raytable  # noqa: F401  (registers the models)
 from .ame import AmeModel
-from .atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from .base import LensModel, Rays, model_class, point_zenith_deg, registered_models
 from .errors import HhcalError, LensFileError
 from .kb import KbModel
@@ -20,6 +19,5 @@ from .raytable import RayTableModel
 __all__ = [
     "AmeModel", "KbModel", "OcamModel", "PinholeModel", "RayTableModel", "LensModel", "Rays",
     "HhcalError", "LensFileError", "load", "loads", "save", "dumps", "builtin", "builtin_names", "resolve",
-    "scale", "from_dict", "to_dict", "model_class", "registered_models", "atomic_path", "atomic_write_text",
-    "atomic_write_bytes", "point_zenith_deg",
+    "scale", "from_dict", "to_dict", "model_class", "registered_models", "point_zenith_deg",
 ]

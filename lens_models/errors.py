@@ -1,22 +1,6 @@
-"""Errors a user can cause. The command line turns these into one-line messages."""
-
-
-class HhcalError(ValueError):
-    """Base of every user-facing error in hhcal (bad file, bad argument, no convergence)."""
+"""The lens models' own error; the project-wide base lives in common.errors."""
+from common.errors import HhcalError, read_text  # noqa: F401  (re-exported: SPEC 9 names lens_models.HhcalError)
 
 
 class LensFileError(HhcalError):
     """A lens file (or OCamCalib result file) that cannot be used, with a one-line reason."""
-
-
-def read_text(path, what: str, error: type = HhcalError) -> str:
-    """The text of a user's file, or `error` with one line: '<path>: no such <what>'."""
-    from pathlib import Path
-
-    path = Path(path)
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise error(f"{path}: no such {what}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error(f"{path}: cannot read ({exc})") from None

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import tomlw
+from common import tomlw
+from common.atomic import atomic_write_text
 from .ame import AmeModel
-from .atomic import atomic_write_text
 from .base import model_class
 from .errors import LensFileError, read_text
 from .kb import KbModel

@@ -33,7 +33,7 @@ import matplotlib.ticker
 import numpy as np
 import pandas as pd
 
-import lens_models as lm
+from common.atomic import atomic_write_text
 from reports import plots
 from reports.plots import plt
 
@@ -376,7 +376,7 @@ def write_ablation_report(out_dir, info: dict, df: pd.DataFrame) -> dict:
     agg_all = pd.concat([a for a in aggs if len(a)], ignore_index=True) if any(len(a) for a in aggs) else pd.DataFrame()
     if len(agg_all):
         agg_all = agg_all[["part"] + [c for c in agg_all.columns if c != "part"]]
-    lm.atomic_write_text(out / "aggregate.csv", agg_all.to_csv(index=False))
-    lm.atomic_write_text(out / "crossing.csv", pd.DataFrame(crossings).to_csv(index=False))
-    lm.atomic_write_text(out / "report.md", "\n".join(L) + "\n")
+    atomic_write_text(out / "aggregate.csv", agg_all.to_csv(index=False))
+    atomic_write_text(out / "crossing.csv", pd.DataFrame(crossings).to_csv(index=False))
+    atomic_write_text(out / "report.md", "\n".join(L) + "\n")
     return {"headline": headline(crossings, n_done, info), "crossings": crossings, "figures": figs_all}

@@ -36,7 +36,6 @@ summary reports the statistics inside that field (*_field_*) beside the whole-ci
 """
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +44,10 @@ import numpy as np
 import pandas as pd
 
 import lens_models as lm
-from lens_models import HhcalError
+from common.atomic import atomic_path
+from common.errors import HhcalError
+from common.jsonfile import write_json
+from common.rotations import kabsch, rodrigues_to_matrix, skew
 
 DISTANCES_MM = (1000.0, 10000.0)
 DEFAULT_GRID = 128          # grid points along the longer sensor side
@@ -59,25 +61,6 @@ class CompareError(HhcalError):
 
 
 # --- helpers --------------------------------------------------------------------------------
-
-def _skew(a: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices: skew(a) @ b = a x b."""
-    k = np.zeros(a.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2] = -a[..., 2], a[..., 1]
-    k[..., 1, 0], k[..., 1, 2] = a[..., 2], -a[..., 0]
-    k[..., 2, 0], k[..., 2, 1] = -a[..., 1], a[..., 0]
-    return k
-
-
-def rotation_from_vector(w) -> np.ndarray:
-    """Rodrigues: rotation vector (3,) -> matrix (3, 3)."""
-    w = np.asarray(w, dtype=np.float64)
-    th = float(np.linalg.norm(w))
-    K = _skew(w)
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * (K @ K)
-
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle between unit vectors (..., 3), accurate near 0 (atan2 of |a x b| and a.b)."""
@@ -142,14 +125,6 @@ class Alignment:
         return origin @ self.R.T + self.t, direction @ self.R.T
 
 
-def kabsch(d_result: np.ndarray, d_truth: np.ndarray) -> np.ndarray:
-    """Rotation R minimising sum |R d_result - d_truth|^2 (Wahba's problem, by SVD)."""
-    H = d_result.T @ d_truth
-    U, _, Vt = np.linalg.svd(H)
-    s = np.sign(np.linalg.det(Vt.T @ U.T))
-    return Vt.T @ np.diag([1.0, 1.0, s]) @ U.T
-
-
 def _line_residual(P, o, d, s):
     """Perpendicular offset of points P from lines (o, d), divided by s: (n, 3) and w = P - o."""
     w = P - o
@@ -173,12 +148,12 @@ def align_rigid(rt, rr, distances=DISTANCES_MM, R0=None, max_iter=30):
         I3 = np.eye(3)
         proj = I3 - d[:, :, None] * d[:, None, :]
         # d e / d omega (left perturbation R -> exp(omega) R) and d e / d t, per point (3 x 6)
-        J_w = proj @ _skew(a) + dw[:, None, None] * _skew(d) + d[:, :, None] * np.cross(w, d)[:, None, :]
+        J_w = proj @ skew(a) + dw[:, None, None] * skew(d) + d[:, :, None] * np.cross(w, d)[:, None, :]
         J = np.concatenate([J_w, -proj], axis=2) / s[:, None, None]
         A = np.einsum("nki,nkj->ij", J, J)
         g = np.einsum("nki,nk->i", J, e)
         step = -np.linalg.lstsq(A, g, rcond=None)[0]
-        R = rotation_from_vector(step[:3]) @ R
+        R = rodrigues_to_matrix(step[:3]) @ R
         t = t + step[3:]
         if np.linalg.norm(step[:3]) < 1e-13 and np.linalg.norm(step[3:]) < 1e-10:
             break
@@ -514,34 +489,8 @@ def compare(lens, truth, residuals: pd.DataFrame | None = None, held_out_corners
 # --- files -----------------------------------------------------------------------------------
 
 def write_csv(df: pd.DataFrame, path) -> None:
-    with lm.atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         df.to_csv(tmp, index=False, float_format="%.10g")
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.bool_):
-        return bool(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _nan_to_none(o):
-    if isinstance(o, float) and not np.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {k: _nan_to_none(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_nan_to_none(v) for v in o]
-    return o
-
-
-def write_json(obj, path) -> None:
-    """JSON with NaN/inf written as null (strict JSON), numpy scalars as numbers."""
-    text = json.dumps(_nan_to_none(json.loads(json.dumps(obj, default=_json_default))), indent=2, allow_nan=False)
-    lm.atomic_write_text(path, text + "\n")
 
 
 def write_tables(c: Comparison, out_dir) -> list[Path]:
@@ -612,7 +561,7 @@ def run(args) -> int:
     lens, _, residuals = load_result(args.result)
     held = None
     if args.held_out:
-        from calib.tables import read_corners
+        from common.tables import read_corners
 
         held = read_corners(args.held_out)
     check_same_sensor(lens, truth)

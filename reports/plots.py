@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-import lens_models as lm  # noqa: E402
+from common.atomic import atomic_path
 
 COLORS = {"ocam": "tab:red", "central": "tab:red", "ame": "tab:blue", "truth": "black"}
 _CYCLE = ["tab:green", "tab:purple", "tab:brown", "tab:olive", "tab:cyan"]
@@ -27,7 +27,7 @@ def color(label: str, i: int = 0) -> str:
 
 def save(fig, path) -> list[Path]:
     path = Path(path)
-    with lm.atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None})
     plt.close(fig)
     return [path]

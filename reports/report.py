@@ -43,7 +43,7 @@ import pandas as pd
 from . import plots
 from .compare import (DEFAULT_BIN_DEG, DEFAULT_GRID, CompareError, compare, fit_std, load_result, pupil_curves,
                       radial_curves, resolve_truth, write_csv, write_json, write_tables)
-import lens_models as lm
+from common.atomic import atomic_write_text
 
 REPORT_FILES = ("summary.json", "report.md", "table1.csv", "table1.md")
 
@@ -164,7 +164,7 @@ def _held_out_for(held_out, label):
     if isinstance(held_out, dict):
         held_out = held_out.get(label)
     if isinstance(held_out, (str, Path)):
-        from calib.tables import read_corners
+        from common.tables import read_corners
 
         return read_corners(held_out)
     return held_out
@@ -482,8 +482,8 @@ def write_report(out_dir, *, truth, results: dict, held_out=None, timings=None, 
     t1 = table1(comparisons, ame)
     write_csv(t1, out / "table1.csv")
     t1_md = table1_markdown(t1, list(comparisons))
-    lm.atomic_write_text(out / "table1.md", t1_md + "\n")
+    atomic_write_text(out / "table1.md", t1_md + "\n")
     s = build_summary(comparisons, truth, split, pupil, timings, versions)
     write_json(s, out / "summary.json")
-    lm.atomic_write_text(out / "report.md", render_markdown(s, t1_md, figs, pc is not None))
+    atomic_write_text(out / "report.md", render_markdown(s, t1_md, figs, pc is not None))
     return s

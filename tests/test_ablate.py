@@ -16,6 +16,7 @@ import pandas as pd
 import pytest
 
 import lens_models as lm
+from common.atomic import atomic_write_text
 from harness import ablate
 from harness.cli import main as hhcal
 
@@ -52,7 +53,7 @@ def toy_cell(study: dict, cell_dir: str) -> dict:
                "ray_error": {"ocam": {"angle_p95_deg": 0.01 * (1 + s)}, "ame": {"angle_p95_deg": 0.01}},
                "timings": {"total_s": float(rng.random())}}
     summary["improvement_percent"] = 100 * (1 - summary["rms_ame"] / summary["rms_central"])
-    lm.atomic_write_text(d / "summary.json", json.dumps(summary))
+    atomic_write_text(d / "summary.json", json.dumps(summary))
     return summary
 
 

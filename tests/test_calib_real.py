@@ -10,7 +10,7 @@ import calib
 import lens_models as lm
 from calib.gauge import gauge_fixed
 from calib.synthetic import synthetic_set
-from calib.tables import board_to_camera
+from common.tables import board_to_camera
 from harness.detect import detect_images
 from lens_models.examples import example_lens
 

@@ -6,6 +6,7 @@ import pytest
 
 import lens_models as lm
 import lens_models.examples  # noqa: F401  (lm.examples)
+from common.rotations import kabsch, rodrigues_to_matrix
 from reports import compare as C
 
 GRID = 64
@@ -60,7 +61,7 @@ def test_lens_against_itself_is_exact(name):
 @pytest.mark.parametrize("t", [(0.0, 0.0, 0.0), (1.5, -0.7, 3.0)])
 @pytest.mark.parametrize("align", ["rotation", "rigid"])
 def test_alignment_recovers_a_moved_frame(strong, align, t):
-    R = C.rotation_from_vector([0.01, -0.02, 0.005])
+    R = rodrigues_to_matrix([0.01, -0.02, 0.005])
     moved = MovedLens(strong, R, t)
     r = C.ray_error(moved, strong, grid=GRID, align=align)
     assert np.abs(r.alignment.R - R).max() < 1e-10
@@ -108,10 +109,10 @@ def test_rigid_alignment_is_a_least_squares_minimum(strong):
     for i in range(6):
         dv = np.zeros(6)
         dv[i] = h
-        cp = cost(C.rotation_from_vector(dv[:3]) @ al.R, al.t + dv[3:])
-        cm = cost(C.rotation_from_vector(-dv[:3]) @ al.R, al.t - dv[3:])
+        cp = cost(rodrigues_to_matrix(dv[:3]) @ al.R, al.t + dv[3:])
+        cm = cost(rodrigues_to_matrix(-dv[:3]) @ al.R, al.t - dv[3:])
         assert abs(cp - cm) / (2 * h) < 1e-6 * c0        # zero gradient (finite differences)
-    assert c0 < cost(C.kabsch(rr.direction, rt.direction), np.zeros(3))
+    assert c0 < cost(kabsch(rr.direction, rt.direction), np.zeros(3))
 
 
 def test_focal_change_gives_the_closed_form_error():
@@ -147,7 +148,7 @@ def test_centre_shift_without_alignment_and_with_it():
     # and it is the least-squares optimum: better than no rotation and than the on-axis guess d / F
     rms = lambda a: np.sqrt(np.mean(np.radians(a) ** 2))  # noqa: E731
     rt, rr = truth.unproject(raw[["u", "v"]].to_numpy()), result.unproject(raw[["u", "v"]].to_numpy())
-    guess = C.rotation_from_vector([0.0, d / F, 0.0])
+    guess = rodrigues_to_matrix([0.0, d / F, 0.0])
     assert rms(aligned.pixels.angle_deg) < rms(C.angle_deg(rr.direction @ guess.T, rt.direction))
     assert rms(aligned.pixels.angle_deg) < 0.5 * rms(raw.angle_deg)
 
@@ -259,7 +260,7 @@ def test_wrong_image_size_is_a_one_line_error(strong):
 def result_files(strong, tmp_path_factory):
     """A result file set as `hhcal calibrate` writes it, plus a held-out corners table."""
     from calib.synthetic import synthetic_set
-    from calib.tables import write_table
+    from common.tables import write_table
 
     d = tmp_path_factory.mktemp("result")
     lens = strong.with_params(strong.params * (1 + 1e-5 * np.arange(strong.params.size)))

@@ -7,7 +7,7 @@ about 124 degrees. What holds today is asserted hard; the issue's RMS target to 
 reached with the edge-model refinement (harness.subpix); its ratio target (no bin above 1.5x the
 near-axis bin) is not, and is an xfail(strict) test, so it turns red the day it passes: 1.58x at
 1024 px and 1.68x at 2048 px on this 8-board scene, 2.50x and 2.56x on 32 boards (`python -m
-harness.bench_detect --accuracy --boards 32 --seed 11`), where the near-axis bin is better
+benchmarks.bench_detect --accuracy --boards 32 --seed 11`), where the near-axis bin is better
 sampled. The errors follow the information in the pixels: the detector's own sigma_px grows
 by 2.1-2.3x over the same bins (the lens compresses the field radially: cells 20 -> 8 px high,
 a corner's lines crossing at 43 instead of 77 degrees; bench_detect --accuracy prints both).
@@ -25,7 +25,7 @@ import pandas as pd
 import pytest
 
 from harness import detect as D
-from harness.bench_detect import accuracy_scene
+from benchmarks.bench_detect import accuracy_scene
 from harness.detect_report import matched, zenith_report
 
 REAL_SETS = {  # prefix: (inner corners counted from the images, images, required detections)
@@ -191,7 +191,7 @@ def rendered(tmp_path_factory):
 
 
 def _scene():
-    from harness.scene import load_scene
+    from scenes.scene import load_scene
 
     return load_scene(accuracy_scene(1024))
 
@@ -293,7 +293,7 @@ def many_boards(tmp_path_factory):
     pytest.importorskip("mitsuba")
     from harness.dataset import load_dataset
     from harness.render import render_dataset
-    from harness.scene import load_scene
+    from scenes.scene import load_scene
 
     d = accuracy_scene(1024)
     d["poses"]["count"], d["seed"] = 32, 11

@@ -14,12 +14,12 @@ import pandas as pd
 import pytest
 
 import lens_models as lm
-from calib.tables import rodrigues_to_matrix
+from common.rotations import rodrigues_to_matrix
 from harness import render as hr
 from harness import sensor as hs
 from harness.dataset import DatasetError, load_dataset, read_image
 from harness.numpy_render import render_reference
-from harness.scene import load_scene
+from scenes.scene import load_scene
 from lens_models.examples import example_lens
 
 from conftest import ROOT
@@ -222,7 +222,7 @@ def test_dataset_files_and_truth(small_dataset):
     assert exr.dtype == np.float32 and exr.shape == (512, 512)
     assert np.abs(exr - png).max() <= 0.5 / 255 + 1e-6
     # the truth is the lens's own projection
-    from calib.tables import board_to_camera
+    from common.tables import board_to_camera
     q, ok = ds.lens.project(board_to_camera(ds.poses, vis))
     assert ok.all() and np.array_equal(q, vis[["u", "v"]].to_numpy())
 

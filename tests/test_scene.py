@@ -8,9 +8,11 @@ import pytest
 from scipy import stats
 
 import lens_models as lm
-from calib.tables import POSE_COLUMNS, rodrigues_to_matrix
+from common.tables import POSE_COLUMNS
+from common.rotations import rodrigues_to_matrix
 from harness.render import truth_table
-from harness.scene import SceneError, generate_poses, load_scene, view_angle_deg
+from scenes.scene import SceneError, load_scene
+from scenes.poses import generate_poses, view_angle_deg
 from lens_models.examples import example_lens
 
 from conftest import ROOT

@@ -3,7 +3,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from calib.tables import TableError, board_to_camera, read_corners, rodrigues_to_matrix, write_table
+from common.tables import TableError, board_to_camera, read_corners, write_table
+from common.rotations import rodrigues_to_matrix
 
 
 def test_rodrigues_matches_opencv(rng):

@@ -10,7 +10,7 @@ Points lie at 0.2-20 m (log-uniform), the range of calibration boards and scenes
 times the example ame lens (20 mm pupil shift) at 5 cm-20 m: points inside the caustic disc
 of a moving pupil (92 mm there) need project's bracketing scan, its slow path.
 
-    python -m harness.bench_models [--n 1000000] [--repeat 3] [--out table.md]
+    python -m benchmarks.bench_models [--n 1000000] [--repeat 3] [--out table.md]
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 import lens_models as lm  # noqa: E402
+from common.atomic import atomic_write_text
 from lens_models.examples import example_lens, pixels_in_view, points_in_view  # noqa: E402
 
 
@@ -93,7 +94,7 @@ def format_table(n: int, base: float, rows) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m harness.bench_models", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_models", description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000, help="number of points (default 1e6)")
     ap.add_argument("--repeat", type=int, default=3, help="repeats; the best is reported")
     ap.add_argument("--out", help="also write the table to this markdown file")
@@ -102,7 +103,7 @@ def main(argv=None) -> int:
     table = format_table(args.n, base, rows)
     print(table)
     if args.out:
-        lm.atomic_write_text(args.out, table + "\n")
+        atomic_write_text(args.out, table + "\n")
     return 0
 
 

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lens_models import HhcalError, atomic_path
+from .atomic import atomic_path
+from .errors import HhcalError
+from .rotations import rodrigues_to_matrix
 
 CORNER_COLUMNS = ["pose", "corner", "X", "Y", "Z", "u", "v"]
 POSE_COLUMNS = ["pose", "rx", "ry", "rz", "tx", "ty", "tz"]
@@ -66,20 +68,6 @@ def read_poses(path) -> pd.DataFrame:
     df = _read(path, POSE_COLUMNS, "poses")
     df["pose"] = df["pose"].astype(int)
     return df
-
-
-def rodrigues_to_matrix(rvec: np.ndarray) -> np.ndarray:
-    """(..., 3) Rodrigues vectors -> (..., 3, 3) rotation matrices (vectorised, exact at 0)."""
-    rvec = np.asarray(rvec, dtype=np.float64)
-    th = np.linalg.norm(rvec, axis=-1)[..., None, None]
-    k = np.zeros(rvec.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -rvec[..., 2], rvec[..., 1], -rvec[..., 0]
-    k = k - np.swapaxes(k, -1, -2)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th ** 2 / 6, np.sin(ths) / ths)
-    b = np.where(small, 0.5 - th ** 2 / 24, (1 - np.cos(ths)) / ths ** 2)
-    return np.eye(3) + a * k + b * (k @ k)
 
 
 def board_to_camera(poses: pd.DataFrame, corners: pd.DataFrame) -> np.ndarray:

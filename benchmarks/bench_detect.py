@@ -1,8 +1,8 @@
 """`make bench-detect`: seconds per image of blind detection beside cv2.findChessboardCornersSB alone,
 on the same rendered images, at 1024 and 2048 px (issue 4).
 
-    python -m harness.bench_detect [--sizes 1024 2048] [--poses 6] [--reps 2] [--out DIR]
-    python -m harness.bench_detect --accuracy [--sizes 1024 2048] [--boards 8] [--seed 7]
+    python -m benchmarks.bench_detect [--sizes 1024 2048] [--poses 6] [--reps 2] [--out DIR]
+    python -m benchmarks.bench_detect --accuracy [--sizes 1024 2048] [--boards 8] [--seed 7]
 
 --accuracy instead measures the detector against truth per 10-degree zenith bin, blind and
 seeded (0.5 px offsets), on accuracy_scene(size): the scene of tests/test_detect.py (8 boards
@@ -30,9 +30,9 @@ from pathlib import Path
 
 import cv2
 
-import lens_models as lm
+from common.atomic import atomic_write_text
 
-from . import detect as D
+from harness import detect as D
 
 ROOT = Path(__file__).resolve().parents[1]
 SB_ONLY_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
@@ -65,7 +65,7 @@ def cell_geometry(truth, report):
     lines deg) of the visible true corners in that bin, from the true grid (subpix.grid_axes)."""
     import numpy as np
 
-    from . import subpix
+    from harness import subpix
     z, h, ang = [], [], []
     for _, t in truth.groupby("pose"):
         t = t.sort_values("corner")
@@ -86,10 +86,10 @@ def cell_geometry(truth, report):
 
 def accuracy(size: int, out_dir: Path, boards: int = 8, seed: int | None = None) -> str:
     """Per-bin table (markdown) of blind and seeded detection against truth; CSV + PNG in out_dir."""
-    from .dataset import load_dataset
-    from .detect_report import write_zenith_report, zenith_report
-    from .render import render_dataset
-    from .scene import load_scene
+    from harness.dataset import load_dataset
+    from harness.detect_report import write_zenith_report, zenith_report
+    from harness.render import render_dataset
+    from scenes.scene import load_scene
 
     scene = accuracy_scene(size)
     tag = f"accuracy_{size}"
@@ -135,9 +135,9 @@ def _median_time(fn, reps):
 
 
 def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
-    from .dataset import load_dataset
-    from .render import render_dataset
-    from .scene import load_scene
+    from harness.dataset import load_dataset
+    from harness.render import render_dataset
+    from scenes.scene import load_scene
 
     ds = load_dataset(render_dataset(None, load_scene(bench_scene(size, poses)), out_dir / f"data_{size}",
                                      progress=False))
@@ -183,13 +183,13 @@ def main(argv=None) -> int:
         text = "\n\n".join(accuracy(s, out, args.boards, args.seed) for s in args.sizes)
         print(text)
         name = "accuracy.md" if args.boards == 8 and args.seed is None else f"accuracy_{args.boards}b_s{args.seed}.md"
-        lm.atomic_write_text(out / name, text + "\n")
+        atomic_write_text(out / name, text + "\n")
         return 0
     rows = [bench_size(s, args.poses, args.reps, out) for s in args.sizes]
     text = table(rows)
     print(text)
-    lm.atomic_write_text(out / "bench_detect.md", text + "\n")
-    lm.atomic_write_text(out / "bench_detect.json", json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(out / "bench_detect.md", text + "\n")
+    atomic_write_text(out / "bench_detect.json", json.dumps(rows, indent=2) + "\n")
     return 0
 
 

@@ -7,7 +7,7 @@ with zenith below 85 degrees (cv2's fisheye model ends at 90), and again below 7
 (where cv2 still converges on this lens). Prints a markdown table with ratios to
 cv2.fisheye.calibrate. Timings never go into tests; this is where they live.
 
-    python -m harness.bench_calib [--poses 60] [--repeat 3] [--scale 1.0] [--seed 1]
+    python -m benchmarks.bench_calib [--poses 60] [--repeat 3] [--scale 1.0] [--seed 1]
 """
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def table(rows) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m harness.bench_calib", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.bench_calib", description=__doc__.splitlines()[0])
     p.add_argument("--poses", type=int, default=60)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--scale", type=float, default=1.0)

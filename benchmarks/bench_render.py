@@ -1,7 +1,7 @@
 """`make bench-render`: seconds per image of the lens sensor beside Mitsuba's own perspective
 sensor, on the same board, film, sampler and integrator, in the same run (issue 3).
 
-    python -m harness.bench_render [--sizes 1024 2048] [--spp 4 16 64] [--reps 3] [--no-dataset]
+    python -m benchmarks.bench_render [--sizes 1024 2048] [--spp 4 16 64] [--reps 3] [--no-dataset]
 
 For every size and spp: one warm-up render per sensor (kernel compilation, reported apart),
 then `reps` timed renders alternating the two sensors (so load from other processes hits both
@@ -25,11 +25,13 @@ from pathlib import Path
 import numpy as np
 
 import lens_models as lm
-from calib.tables import rodrigues_to_matrix
+from common.atomic import atomic_path, atomic_write_text
+from common.rotations import rodrigues_to_matrix
 
-from . import render as hr
-from . import sensor as hs
-from .scene import generate_poses, load_scene
+from harness import render as hr
+from harness import sensor as hs
+from scenes.poses import generate_poses
+from scenes.scene import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 PANCAM_60 = ROOT / "scenes" / "pancam_60.toml"
@@ -146,13 +148,13 @@ def plot(rows, path):
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    with lm.atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m harness.bench_render", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.bench_render", description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[1024, 2048])
     p.add_argument("--spp", type=int, nargs="+", default=[4, 16, 64])
     p.add_argument("--reps", type=int, default=3)
@@ -168,8 +170,8 @@ def main(argv=None) -> int:
     text = markdown(rows, ds)
     print(text)
     out = Path(args.out)
-    lm.atomic_write_text(out / "bench_render.md", text)
-    lm.atomic_write_text(out / "bench_render.json", json.dumps({"rows": rows, "dataset": ds, "versions": hr.versions()}, indent=2) + "\n")
+    atomic_write_text(out / "bench_render.md", text)
+    atomic_write_text(out / "bench_render.json", json.dumps({"rows": rows, "dataset": ds, "versions": hr.versions()}, indent=2) + "\n")
     plot(rows, out / "bench_render.png")
     return 0
 
