@@ -16,16 +16,21 @@ def skew(a) -> np.ndarray:
     return k - np.swapaxes(k, -1, -2)
 
 
+def _angle(v, small: float):
+    """|v| as (..., 1, 1), the mask of angles below `small`, and |v| with those set to 1 (safe to divide)."""
+    th = np.linalg.norm(v, axis=-1)[..., None, None]
+    tiny = th < small
+    return th, tiny, np.where(tiny, 1.0, th)
+
+
 def rodrigues_to_matrix(rvec) -> np.ndarray:
     """(..., 3) Rodrigues vectors -> (..., 3, 3) rotation matrices (vectorised, exact at 0)."""
     rvec = np.asarray(rvec, dtype=np.float64)
-    th = np.linalg.norm(rvec, axis=-1)[..., None, None]
-    k = skew(rvec)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th ** 2 / 6, np.sin(ths) / ths)
-    b = np.where(small, 0.5 - th ** 2 / 24, (1 - np.cos(ths)) / ths ** 2)
-    return np.eye(3) + a * k + b * (k @ k)
+    K = skew(rvec)
+    th, tiny, ths = _angle(rvec, 1e-8)
+    a = np.where(tiny, 1.0 - th ** 2 / 6, np.sin(ths) / ths)
+    b = np.where(tiny, 0.5 - th ** 2 / 24, (1 - np.cos(ths)) / ths ** 2)
+    return np.eye(3) + a * K + b * (K @ K)
 
 
 def matrix_to_rodrigues(R) -> np.ndarray:
@@ -40,12 +45,10 @@ def matrix_to_rodrigues(R) -> np.ndarray:
 def right_jacobian(v) -> np.ndarray:
     """(..., 3) Rodrigues vectors -> (..., 3, 3) right Jacobians of SO(3)."""
     v = np.asarray(v, dtype=np.float64)
-    th = np.linalg.norm(v, axis=-1)[..., None, None]
     K = skew(v)
-    small = th < 1e-6
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 0.5 - th ** 2 / 24, (1 - np.cos(ths)) / ths ** 2)
-    b = np.where(small, 1.0 / 6 - th ** 2 / 120, (ths - np.sin(ths)) / ths ** 3)
+    th, tiny, ths = _angle(v, 1e-6)
+    a = np.where(tiny, 0.5 - th ** 2 / 24, (1 - np.cos(ths)) / ths ** 2)
+    b = np.where(tiny, 1.0 / 6 - th ** 2 / 120, (ths - np.sin(ths)) / ths ** 3)
     return np.eye(3) - a * K + b * (K @ K)
 
 
