@@ -1,4 +1,18 @@
-"""Shared pieces of every lens model: the ray bundle, the registry, the root finder."""
+"""Shared pieces of every lens model: the ray bundle, the registry, the model API, the root finder.
+
+The model API (what calib, reports and harness ask of a model; none of them indexes a
+parameter vector by hand or probes attributes):
+
+    central                 class attribute: the family is central (its instances may say so too)
+    param_groups()          named slices of params: "center", "affine", "radial", "focal", "pupil", ...
+    fixed_mask()            slots fixed by the gauge or by convention, never freed by a calibrator
+    config(), with_config() configuration values that are not optimised (AME: rho_s)
+    with_params(p, check, max_zenith_deg=None, **config)   a copy with other parameters
+    field_split_deg()       zenith where a report splits narrow / hyper-hemispherical field
+    has_pupil, with_pupil_zeroed()   the nested no-pupil model
+    monotonic_zenith_deg()  largest zenith of the monotonic range (a calibrator's working limit)
+    file_keys(), to_file_dict(), from_file_dict()   the model's lens-file schema (SPEC 3)
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,6 +41,11 @@ def registered_models() -> list[str]:
     return list(_REGISTRY)
 
 
+def unregister(name: str) -> None:
+    """Remove a model from the registry (a test that registered its own model cleans up)."""
+    _REGISTRY.pop(name, None)
+
+
 def model_class(name: str) -> type:
     try:
         return _REGISTRY[name]
@@ -47,12 +66,55 @@ class Rays:
         return self.origin + np.asarray(distance)[..., None] * self.direction
 
 
+class central_unless_shifted:
+    """`central` of a family that may have a moving pupil: False on the class, and on an instance
+    whatever the instance's pupil says (fn(self)), so a copy with the pupil zeroed is central."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def __get__(self, obj, cls=None):
+        return False if obj is None else bool(self.fn(obj))
+
+
+def need(d: dict, key: str, where: str = ""):
+    """d[key], or a LensFileError naming the missing key (where: "table." prefix)."""
+    if key not in d:
+        raise LensFileError(f"missing key {where}{key}")
+    return d[key]
+
+
+def file_floats(v, key: str, n: int | None = None) -> np.ndarray:
+    """A lens-file value as finite float64 numbers (n of them when given), else a one-line error."""
+    try:
+        a = np.array(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise LensFileError(f"{key} must be numbers, got {v!r}") from None
+    a = np.atleast_1d(a)
+    if n is not None and a.size != n:
+        raise LensFileError(f"{key} must have {n} values, got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise LensFileError(f"{key} holds a non-finite value")
+    return a
+
+
+def table_floats(tab: dict, table: str, key: str, n: int | None = None) -> np.ndarray:
+    """Numbers of key in the model's own table [table] (required)."""
+    return file_floats(need(tab, key, f"{table}."), f"{table}.{key}", n)
+
+
+def table_float(tab: dict, table: str, key: str) -> float:
+    return float(table_floats(tab, table, key, 1)[0])
+
+
 class LensModel:
-    """Common interface. Subclasses set model_name, implement the equations.
+    """Common interface. Subclasses set model_name, implement the equations and the model API.
 
     project(p, jac=False) -> (q, valid) or, with jac=True, (q, valid, dq_dp, dq_dparams)
     unproject(q) -> Rays
     params / param_names / with_params(vector): the flat parameter vector calibrators fit.
+    The rest of the API (module docstring) has defaults here for a model without groups,
+    configuration or pupil.
     """
 
     model_name = "?"
@@ -102,6 +164,69 @@ class LensModel:
         q = np.asarray(q)
         w, h = self.image_size
         return (q[..., 0] >= -0.5) & (q[..., 0] <= w - 0.5) & (q[..., 1] >= -0.5) & (q[..., 1] <= h - 0.5)
+
+    # --- the model API: defaults ---------------------------------------------------------
+    def param_groups(self) -> dict:
+        """Named slices of params (see the module docstring); they cover params without overlap."""
+        raise NotImplementedError(f"{self.model_name} declares no parameter groups")
+
+    def fixed_mask(self) -> np.ndarray:
+        """True for the slots a calibrator must hold (gauge or convention); none by default."""
+        return np.zeros(len(self.param_names), dtype=bool)
+
+    def config(self) -> dict:
+        """Configuration values that are not optimised (none by default)."""
+        return {}
+
+    def with_config(self, **cfg):
+        """A copy with other configuration values (keys of config())."""
+        unknown = sorted(set(cfg) - set(self.config()))
+        if unknown:
+            raise LensFileError(f"{self.model_name} has no configuration value {', '.join(unknown)} "
+                                f"(known: {', '.join(self.config()) or 'none'})")
+        return self.with_params(self.params, **cfg)
+
+    def field_split_deg(self):
+        """Zenith (deg) where a report splits the field in two regions; None for one region."""
+        return None
+
+    @property
+    def has_pupil(self) -> bool:
+        return "pupil" in self.param_groups()
+
+    def with_pupil_zeroed(self):
+        """A copy with the "pupil" group zeroed: the nested model without pupil shift."""
+        groups = self.param_groups()
+        if "pupil" not in groups:
+            raise LensFileError(f"model {self.model_name!r} has no pupil parameters to zero")
+        p = self.params.copy()
+        p[groups["pupil"]] = 0.0
+        return self.with_params(p)
+
+    def monotonic_zenith_deg(self) -> float:
+        """Largest zenith (deg) of the model's monotonic range (max_zenith_deg by default)."""
+        return self.max_zenith_deg
+
+    problem = None      # why the zenith map is not usable up to max_zenith_deg (check=False), else None
+
+    # --- lens-file schema (SPEC 3): the model's own keys ---------------------------------------
+    @classmethod
+    def file_keys(cls):
+        """(top-level keys, name of the model's own table or None, that table's keys)."""
+        raise NotImplementedError(f"{cls.model_name} declares no lens-file keys")
+
+    def to_file_dict(self) -> dict:
+        """The model's own lens-file keys (center first), beside the common ones."""
+        if hasattr(type(self), "to_dict"):        # a model written before this hook had its name
+            return self.to_dict()
+        raise NotImplementedError(f"{self.model_name} has no lens-file writer")
+
+    @classmethod
+    def from_file_dict(cls, d: dict, table: dict, image_size, common: dict, source: str = "lens"):
+        """Build from a parsed lens file d (keys checked), its own table (or {}), the parsed image
+        size and the common keyword arguments (max_zenith_deg, name, fit, check); source is
+        where the text came from (a path: files named relative to it)."""
+        raise NotImplementedError(f"{cls.model_name} has no lens-file reader")
 
     def param_dict(self) -> dict:
         return dict(zip(self.param_names, self.params.tolist()))

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import LensModel, newton_increasing, register
+from .base import LensModel, file_floats, need, newton_increasing, register, table_float, table_floats
 from .errors import LensFileError
 from .ops import NUMPY
 
@@ -52,9 +52,29 @@ class KbModel(LensModel):
     def params(self):
         return np.concatenate([[self.fx, self.fy], self.center, self.k])
 
-    def with_params(self, params, check=False):
+    def with_params(self, params, check=False, max_zenith_deg=None):
         p = np.asarray(params, dtype=np.float64)
-        return type(self)(self.image_size, p[2:4], p[0], p[1], p[4:8], self.max_zenith_deg, self.name, None, check)
+        zen = self.max_zenith_deg if max_zenith_deg is None else max_zenith_deg
+        return type(self)(self.image_size, p[2:4], p[0], p[1], p[4:8], zen, self.name, None, check)
+
+    def param_groups(self):
+        return {"focal": slice(0, 2), "center": slice(2, 4), "radial": slice(4, 8)}
+
+    def monotonic_zenith_deg(self):
+        return float(np.degrees(self.theta_max))
+
+    @classmethod
+    def init_from_points(cls, image_size, center, P, uv, max_zenith_deg):
+        """A first model from camera-frame points P (n, 3) and their pixels (n, 2), the centre
+        given: theta_d linear in (f, f k1, ..., f k4) by least squares; None when no f > 0 fits."""
+        theta = np.arctan2(np.hypot(P[:, 0], P[:, 1]), P[:, 2])
+        rho = np.hypot(uv[:, 0] - center[0], uv[:, 1] - center[1])
+        V = np.stack([theta ** (2 * i + 1) for i in range(5)], axis=1)
+        c, *_ = np.linalg.lstsq(V, rho, rcond=None)
+        f = c[0]
+        if not (f > 0):
+            return None
+        return cls(image_size, center, f, f, c[1:] / f, max_zenith_deg, check=False)
 
     def scaled(self, s):
         s = float(s)
@@ -149,5 +169,15 @@ class KbModel(LensModel):
         J_t[~valid] = np.nan
         return q, valid.reshape(shape), J_p.reshape(shape + (2, 3)), J_t.reshape(shape + (2, 8))
 
-    def to_dict(self):
+    @classmethod
+    def file_keys(cls):
+        return {"center"}, "kb", {"fx", "fy", "k"}
+
+    def to_file_dict(self):
         return {"center": self.center.tolist(), "kb": {"fx": self.fx, "fy": self.fy, "k": self.k.tolist()}}
+
+    @classmethod
+    def from_file_dict(cls, d, table, image_size, common, source="lens"):
+        center = file_floats(need(d, "center"), "center", 2)
+        return cls(image_size, center, table_float(table, "kb", "fx"), table_float(table, "kb", "fy"),
+                   table_floats(table, "kb", "k", 4), **common)

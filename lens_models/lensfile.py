@@ -10,97 +10,72 @@ import numpy as np
 
 from common import tomlw
 from common.atomic import atomic_write_text
-from .ame import AmeModel
-from .base import model_class
+from .base import file_floats, model_class, need, registered_models
 from .errors import LensFileError, read_text
-from .kb import KbModel
 from .ocam import OcamModel
-from .pinhole import PinholeModel
-from .raytable import RayTableModel
 
 _COMMON = {"model", "name", "image_size", "max_zenith_deg", "fit"}
-# top-level keys and the model's own table (with its keys) for each model
-_SCHEMA = {
-    "ocam": ({"center", "affine", "poly"}, None, set()),
-    "ame": ({"center", "affine", "poly"}, "ame", {"rho_s", "hh", "z_a", "b2", "c2"}),
-    "raytable": ({"center", "affine"}, "raytable", {"rho", "zenith_deg", "pupil_r", "pupil_z"}),
-    "kb": ({"center"}, "kb", {"fx", "fy", "k"}),
-    "pinhole": ({"center"}, "pinhole", {"fx", "fy", "dist"}),
-}
-_TABLES = {"ame", "raytable", "kb", "pinhole"}
+# Each model class declares its own keys (file_keys, from_file_dict, to_file_dict). A model
+# class without those hooks may still be read through an entry here:
+#   name -> (top-level keys, its table or None, that table's keys, build(d, table, size, common, source))
+_SCHEMA: dict = {}
 
 
-def _need(d: dict, key: str, where: str):
-    if key not in d:
-        raise LensFileError(f"missing key {where}{key}")
-    return d[key]
-
-
-def _floats(v, key: str, n: int | None = None):
+def _schema(name: str):
+    """(top keys, table, table keys, build) of a model, None for one without lens-file hooks."""
+    if name in _SCHEMA:
+        return _SCHEMA[name]
+    cls = model_class(name)
     try:
-        a = np.array(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise LensFileError(f"{key} must be numbers, got {v!r}") from None
-    a = np.atleast_1d(a)
-    if n is not None and a.size != n:
-        raise LensFileError(f"{key} must have {n} values, got {a.size}")
-    if not np.all(np.isfinite(a)):
-        raise LensFileError(f"{key} holds a non-finite value")
-    return a
+        return (*cls.file_keys(), cls.from_file_dict)
+    except NotImplementedError:
+        return None
+
+
+def _known_models() -> list:
+    return [n for n in dict.fromkeys(registered_models() + list(_SCHEMA)) if _schema(n) is not None]
+
+
+def _tables(known) -> set:
+    return {t for t in (_schema(n)[1] for n in known) if t}
 
 
 def from_dict(d: dict, source: str = "lens", check: bool = True):
     """Build a model from a parsed lens file, rejecting unknown keys by name."""
     if not isinstance(d, dict):
         raise LensFileError(f"{source}: not a TOML table")
-    name = _need(d, "model", "")
-    if name not in _SCHEMA:
-        raise LensFileError(f"unknown model {name!r} (known: {', '.join(_SCHEMA)})")
-    top, table, tkeys = _SCHEMA[name]
+    name = need(d, "model")
+    known = _known_models()
+    if name not in known:
+        raise LensFileError(f"unknown model {name!r} (known: {', '.join(known)})")
+    top, table, tkeys, build = _schema(name)
+    tables = _tables(known)
     for k in d:
         if k in _COMMON or k in top or k == table:
             continue
-        if k in _TABLES:
+        if k in tables:
             raise LensFileError(f"table [{k}] does not belong to model {name!r}")
         raise LensFileError(f"unknown key {k!r}")
     tab = {}
     if table:
-        tab = _need(d, table, "")
+        tab = need(d, table)
         if not isinstance(tab, dict):
             raise LensFileError(f"{table} must be a table")
         for k in tab:
             if k not in tkeys:
                 raise LensFileError(f"unknown key {table}.{k}")
-    size = _floats(_need(d, "image_size", ""), "image_size", 2)
+    size = file_floats(need(d, "image_size"), "image_size", 2)
     if np.any(size != np.round(size)) or np.any(size <= 0):
         raise LensFileError(f"image_size must be two positive integers, got {d['image_size']}")
     size = tuple(int(x) for x in size)
-    mz = float(_floats(_need(d, "max_zenith_deg", ""), "max_zenith_deg", 1)[0])
-    center = _floats(_need(d, "center", ""), "center", 2)
+    mz = float(file_floats(need(d, "max_zenith_deg"), "max_zenith_deg", 1)[0])
     common = dict(max_zenith_deg=mz, name=str(d.get("name", "")), fit=d.get("fit"), check=check)
-    if name in ("ocam", "ame", "raytable"):
-        affine = _floats(d.get("affine", [1.0, 0.0, 0.0]), "affine", 3)
-    if name == "ocam":
-        return OcamModel(size, center, affine, _floats(_need(d, "poly", ""), "poly"), **common)
-    if name == "ame":
-        poly = _floats(_need(d, "poly", ""), "poly")
-        hh = _floats(_need(tab, "hh", "ame."), "ame.hh", 2)
-        vals = {k: float(_floats(_need(tab, k, "ame."), f"ame.{k}", 1)[0]) for k in ("rho_s", "z_a", "b2", "c2")}
-        return AmeModel(size, center, affine, poly, vals["rho_s"], hh, vals["z_a"], vals["b2"], vals["c2"], **common)
-    if name == "raytable":
-        cols = [_floats(_need(tab, k, "raytable."), f"raytable.{k}") for k in ("rho", "zenith_deg", "pupil_r", "pupil_z")]
-        return RayTableModel(size, center, affine, *cols, **common)
-    if name == "kb":
-        return KbModel(size, center, float(_floats(_need(tab, "fx", "kb."), "kb.fx", 1)[0]),
-                       float(_floats(_need(tab, "fy", "kb."), "kb.fy", 1)[0]), _floats(_need(tab, "k", "kb."), "kb.k", 4), **common)
-    return PinholeModel(size, center, float(_floats(_need(tab, "fx", "pinhole."), "pinhole.fx", 1)[0]),
-                        float(_floats(_need(tab, "fy", "pinhole."), "pinhole.fy", 1)[0]),
-                        _floats(_need(tab, "dist", "pinhole."), "pinhole.dist", 5), **common)
+    return build(d, tab, size, common, source=source)
 
 
 def to_dict(m) -> dict:
     d = {"model": m.model_name, "name": m.name, "image_size": list(m.image_size)}
-    body = m.to_dict()
+    body = m.to_file_dict()
     d["center"] = body.pop("center")
     for k in ("affine", "poly"):
         if k in body:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import register
+from .base import file_floats, need, register
 from .errors import LensFileError
 from .ops import NUMPY
 from .poly import horner, horner_d, powers
@@ -31,9 +31,25 @@ class OcamModel(RadialModel):
     def params(self):
         return np.concatenate([self.center, self.affine, self.poly])
 
-    def with_params(self, params, check=False):
+    def with_params(self, params, check=False, max_zenith_deg=None):
         p = np.asarray(params, dtype=np.float64)
-        return type(self)(self.image_size, p[0:2], p[2:5], p[5:], self.max_zenith_deg, self.name, None, check)
+        zen = self.max_zenith_deg if max_zenith_deg is None else max_zenith_deg
+        return type(self)(self.image_size, p[0:2], p[2:5], p[5:], zen, self.name, None, check)
+
+    def param_groups(self):
+        return {**self._frame_groups(), "radial": slice(5, 5 + self.poly.size)}
+
+    def fixed_mask(self):
+        m = np.zeros(5 + self.poly.size, dtype=bool)
+        m[4] = True         # e = 0: the affine's rotation gauge (calib.gauge)
+        m[6] = True         # a1 = 0 (OCamCalib's convention)
+        return m
+
+    def rescaled_ideal(self, s, affine=None, check=True):
+        """The same rays with the ideal radius divided by s (and another affine): f'(rho) = f(s rho) / s."""
+        i = np.arange(self.poly.size)
+        return type(self)(self.image_size, self.center, self.affine if affine is None else affine,
+                          self.poly * s ** (i - 1.0), self.max_zenith_deg, self.name, None, check)
 
     def scaled(self, s):
         s = float(s)
@@ -54,5 +70,14 @@ class OcamModel(RadialModel):
     def dg_dradial(self, rho, r, z):
         return -r[:, None] * powers(rho, self.poly.size)
 
-    def to_dict(self):
+    @classmethod
+    def file_keys(cls):
+        return {"center", "affine", "poly"}, None, set()
+
+    def to_file_dict(self):
         return {"center": self.center.tolist(), "affine": self.affine.tolist(), "poly": self.poly.tolist()}
+
+    @classmethod
+    def from_file_dict(cls, d, table, image_size, common, source="lens"):
+        center, affine = cls._read_frame(d)
+        return cls(image_size, center, affine, file_floats(need(d, "poly"), "poly"), **common)

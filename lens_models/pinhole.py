@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import LensModel, register
+from .base import LensModel, file_floats, need, register, table_float, table_floats
 from .errors import LensFileError
 from .ops import NUMPY
 
@@ -62,9 +62,16 @@ class PinholeModel(LensModel):
     def params(self):
         return np.concatenate([[self.fx, self.fy], self.center, self.dist])
 
-    def with_params(self, params, check=False):
+    def with_params(self, params, check=False, max_zenith_deg=None):
         p = np.asarray(params, dtype=np.float64)
-        return type(self)(self.image_size, p[2:4], p[0], p[1], p[4:9], self.max_zenith_deg, self.name, None, check)
+        zen = self.max_zenith_deg if max_zenith_deg is None else max_zenith_deg
+        return type(self)(self.image_size, p[2:4], p[0], p[1], p[4:9], zen, self.name, None, check)
+
+    def param_groups(self):
+        return {"focal": slice(0, 2), "center": slice(2, 4), "radial": slice(4, 9)}   # k1, k2, p1, p2, k3
+
+    def monotonic_zenith_deg(self):
+        return float(np.degrees(np.arctan(self.r_max)))
 
     def scaled(self, s):
         s = float(s)
@@ -152,5 +159,15 @@ class PinholeModel(LensModel):
         J_t[~valid] = np.nan
         return q, valid.reshape(shape), J_p.reshape(shape + (2, 3)), J_t.reshape(shape + (2, 9))
 
-    def to_dict(self):
+    @classmethod
+    def file_keys(cls):
+        return {"center"}, "pinhole", {"fx", "fy", "dist"}
+
+    def to_file_dict(self):
         return {"center": self.center.tolist(), "pinhole": {"fx": self.fx, "fy": self.fy, "dist": self.dist.tolist()}}
+
+    @classmethod
+    def from_file_dict(cls, d, table, image_size, common, source="lens"):
+        center = file_floats(need(d, "center"), "center", 2)
+        return cls(image_size, center, table_float(table, "pinhole", "fx"), table_float(table, "pinhole", "fy"),
+                   table_floats(table, "pinhole", "dist", 5), **common)

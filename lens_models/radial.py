@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import LensModel, newton_increasing
+from .base import LensModel, file_floats, need, newton_increasing
 from .errors import LensFileError
 from .ops import NUMPY
 
@@ -30,7 +30,7 @@ _CHUNK = 32768          # project solves in chunks that stay in cache (2x faster
 
 
 class RadialModel(LensModel):
-    n_radial: int = 0       # number of radial parameters after cx, cy, c, d, e
+    """The meridional family; params start with cx, cy, c, d, e (groups "center", "affine")."""
 
     def __init__(self, image_size, center, affine, max_zenith_deg, name="", fit=None, check=True):
         super().__init__(image_size, max_zenith_deg, name, fit)
@@ -124,6 +124,17 @@ class RadialModel(LensModel):
         i = np.minimum(s.astype(np.intp), _INV_NODES - 2)
         lo = self._inv_rho[i]
         return lo + (s - i) * (self._inv_rho[i + 1] - lo)
+
+    def monotonic_zenith_deg(self) -> float:
+        return float(self.zenith(self.rho_max))
+
+    def _frame_groups(self) -> dict:
+        return {"center": slice(0, 2), "affine": slice(2, 5)}
+
+    @staticmethod
+    def _read_frame(d: dict):
+        """(center, affine) of a lens file: the affine defaults to the identity [1, 0, 0]."""
+        return file_floats(need(d, "center"), "center", 2), file_floats(d.get("affine", [1.0, 0.0, 0.0]), "affine", 3)
 
     # --- zenith map and IFOV ----------------------------------------------------------------
     def zenith(self, rho) -> np.ndarray:
@@ -276,7 +287,7 @@ class RadialModel(LensModel):
         return q, valid, J_p.reshape(shape + (2, 3)), J_t.reshape(shape + (2, len(self.param_names)))
 
     def dg_dradial(self, rho, r, z):
-        """(n, n_radial) partial derivatives of g in the radial parameters."""
+        """(n, P - 5) partial derivatives of g in the parameters after cx, cy, c, d, e."""
         raise NotImplementedError
 
     def _jacobians(self, X, Y, Z, r, rho, cphi, sphi, x, y):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from .base import register
+from .base import central_unless_shifted, register, table_floats
 from .errors import LensFileError
 from .ops import NUMPY
 from .radial import RadialModel
@@ -65,7 +65,6 @@ class RayTableModel(RadialModel):
             raise LensFileError(f"zenith map not monotonic: raytable.zenith_deg stops increasing at rho = {self.rho_knots[k]:g} px")
         if self.pupil_r_knots[0] != 0.0:
             raise LensFileError("raytable.pupil_r must be 0 on the axis (rho = 0)")
-        self.central = bool(np.all(self.pupil_r_knots == 0) and np.all(self.pupil_z_knots == self.pupil_z_knots[0]))
         self._zen = _Pchip(self.rho_knots, np.radians(self.zenith_knots))
         self._pr = _Pchip(self.rho_knots, self.pupil_r_knots)
         self._pz = _Pchip(self.rho_knots, self.pupil_z_knots)
@@ -76,9 +75,23 @@ class RayTableModel(RadialModel):
 
     param_names = ()
 
+    @central_unless_shifted
+    def central(self):
+        return np.all(self.pupil_r_knots == 0) and np.all(self.pupil_z_knots == self.pupil_z_knots[0])
+
     @property
     def params(self):
         return np.zeros(0)
+
+    def with_params(self, params, check=False, max_zenith_deg=None):
+        if np.asarray(params).size:
+            raise ValueError("raytable has no parameters")
+        zen = self.max_zenith_deg if max_zenith_deg is None else max_zenith_deg
+        return type(self)(self.image_size, self.center, self.affine, self.rho_knots, self.zenith_knots,
+                          self.pupil_r_knots, self.pupil_z_knots, zen, self.name, None, check)
+
+    def param_groups(self):
+        return {}       # a truth lens: its centre, affine and samples are not a fitted vector
 
     def meridian(self, rho, ops=NUMPY):
         zen = self._zen(rho, ops)
@@ -102,7 +115,17 @@ class RayTableModel(RadialModel):
         return type(self)(size, center, self.affine, self.rho_knots * s, self.zenith_knots,
                           self.pupil_r_knots, self.pupil_z_knots, self.max_zenith_deg, name)
 
-    def to_dict(self):
+    @classmethod
+    def file_keys(cls):
+        return {"center", "affine"}, "raytable", {"rho", "zenith_deg", "pupil_r", "pupil_z"}
+
+    def to_file_dict(self):
         return {"center": self.center.tolist(), "affine": self.affine.tolist(),
                 "raytable": {"rho": self.rho_knots.tolist(), "zenith_deg": self.zenith_knots.tolist(),
                              "pupil_r": self.pupil_r_knots.tolist(), "pupil_z": self.pupil_z_knots.tolist()}}
+
+    @classmethod
+    def from_file_dict(cls, d, table, image_size, common, source="lens"):
+        center, affine = cls._read_frame(d)
+        cols = [table_floats(table, "raytable", k) for k in ("rho", "zenith_deg", "pupil_r", "pupil_z")]
+        return cls(image_size, center, affine, *cols, **common)

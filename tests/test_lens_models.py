@@ -358,3 +358,92 @@ def test_builtins_and_resolve():
     assert {"pancam_like", "pancam_strong"} <= set(lm.builtin_names())
     m = lm.resolve("pancam_strong@0.25")
     assert m.image_size == (512, 512) and m.c2 == pytest.approx(-4.4e-4 / 0.0625)
+
+
+# --- the model API (lens_models.base): what calib, reports and harness ask of a model ----------
+
+# slots held by a gauge or a convention (SPEC 2.1: e = 0 rotation gauge, a1 = 0; SPEC 2.2: z_a = 0)
+GAUGE_SLOTS = {"ocam": {"e", "a1"}, "ame": {"e", "a1", "z_a"}, "kb": set(), "pinhole": set(), "raytable": set()}
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_param_groups_cover_params_without_overlap(name):
+    m = example_lens(name)
+    n = m.params.size
+    assert len(m.param_names) == n
+    groups = m.param_groups()
+    idx = np.concatenate([np.arange(n)[s] for s in groups.values()] or [np.zeros(0, int)])
+    assert sorted(idx.tolist()) == list(range(n)), groups          # every slot once
+    if n:
+        assert "center" in groups
+        np.testing.assert_array_equal(m.params[groups["center"]], m.center)
+    if "affine" in groups:
+        np.testing.assert_array_equal(m.params[groups["affine"]], m.affine)
+    if "focal" in groups:
+        np.testing.assert_array_equal(m.params[groups["focal"]], [m.fx, m.fy])
+    mask = m.fixed_mask()
+    assert mask.dtype == bool and mask.shape == (n,)
+    if name in GAUGE_SLOTS:
+        assert {p for p, f in zip(m.param_names, mask) if f} == GAUGE_SLOTS[name]
+    assert isinstance(lm.model_class(name).central, bool)         # the family's, on the class
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_with_config_round_trip(name, rng):
+    m = example_lens(name)
+    cfg = m.config()
+    q = pixels_in_view(m, 300, rng)
+    same = m.with_config(**cfg)
+    np.testing.assert_array_equal(same.params, m.params)
+    np.testing.assert_array_equal(same.unproject(q).direction, m.unproject(q).direction)
+    for k, v in cfg.items():
+        other = m.with_config(**{k: v * 1.01})
+        assert other.config()[k] == v * 1.01
+        np.testing.assert_array_equal(other.params, m.params)       # configuration is not a parameter
+        back = other.with_config(**cfg)
+        np.testing.assert_array_equal(back.unproject(q).direction, m.unproject(q).direction)
+    with pytest.raises(lm.LensFileError, match="no configuration value"):
+        m.with_config(not_a_key=1.0)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_field_split_is_the_zenith_at_rho_s(name):
+    m = example_lens(name)
+    split = m.field_split_deg()
+    if "rho_s" not in m.config():
+        assert split is None
+        return
+    rho_s = m.config()["rho_s"]
+    # SPEC 2.2: at rho_s (t = 0) the ray direction is (rho, -f_N(rho)), f_N the ocam polynomial
+    f = np.polynomial.polynomial.polyval(rho_s, m.poly)
+    assert split == pytest.approx(np.degrees(np.arctan2(rho_s, -f)), abs=1e-12)
+    # and the pixel at ideal radius rho_s unprojects to that zenith
+    u, v = m.from_ideal(np.array([rho_s]), np.array([0.0]))
+    assert m.zenith_deg_of_pixel(np.stack([u, v], -1))[0] == pytest.approx(split, abs=1e-9)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_pupil_zeroed_is_a_central_bundle(name, rng):
+    m = example_lens(name)
+    if not m.has_pupil:
+        with pytest.raises(lm.LensFileError, match="no pupil"):
+            m.with_pupil_zeroed()
+        return
+    assert not m.central
+    z = m.with_pupil_zeroed()
+    assert z.central and not type(z).central
+    q = pixels_in_view(m, 2000, rng)
+    a, b = m.unproject(q), z.unproject(q)
+    assert np.ptp(a.origin, axis=0).max() > 0.1                # the example's pupil moves (mm)
+    np.testing.assert_array_equal(np.ptp(b.origin, axis=0), 0.0)   # one centre of projection
+    np.testing.assert_allclose(b.direction, a.direction, atol=1e-12)  # same directions, origins moved
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_lens_file_keys_declared_by_the_model(name):
+    m = example_lens(name)
+    top, table, tkeys = type(m).file_keys()
+    body = m.to_file_dict()
+    assert set(body) - {table} <= top
+    if table:
+        assert set(body[table]) == tkeys
