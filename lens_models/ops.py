@@ -12,6 +12,7 @@ import numpy as np
 
 class NumpyOps:
     name = "numpy"
+    eps = float(np.finfo(np.float64).eps)     # machine epsilon of the float type
     sqrt = staticmethod(np.sqrt)
     sin = staticmethod(np.sin)
     cos = staticmethod(np.cos)
@@ -34,6 +35,12 @@ class NumpyOps:
     def interval(knots: np.ndarray, x):
         """Index i of the knot interval [knots[i], knots[i+1]) holding x, clamped to the table."""
         return np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
+
+    @staticmethod
+    def uniform_interval(x, x0: float, inv_step: float, n: int):
+        """Index i of the cell [x0 + i h, x0 + (i+1) h) of a uniform table of n knots holding x, clamped."""
+        s = np.clip(np.nan_to_num((np.asarray(x) - x0) * inv_step), 0.0, n - 2.0)
+        return np.floor(s).astype(np.intp)
 
     @staticmethod
     def gather(table: np.ndarray, idx):
@@ -63,6 +70,7 @@ class DrJitOps:
         self.abs = dr.abs
         self.maximum = dr.maximum
         self.minimum = dr.minimum
+        self.eps = 2.0 ** -52 if dr.type_v(self.Float) == dr.VarType.Float64 else 2.0 ** -23
         self._tables = {}
 
     def where(self, cond, a, b):
@@ -88,6 +96,11 @@ class DrJitOps:
         idx = dr.binary_search(0, n - 1, lambda i: dr.gather(self.Float, kt, i) <= x)
         # binary_search returns the first i with knots[i] > x (n-1 if none): step back one
         return dr.select(idx > 0, idx - 1, 0)
+
+    def uniform_interval(self, x, x0: float, inv_step: float, n: int):
+        dr = self.dr
+        s = dr.minimum(dr.maximum((x - x0) * inv_step, 0.0), n - 2.0)
+        return self.UInt(dr.floor(s))
 
     def gather(self, table, idx):
         return self.dr.gather(self.Float, self._table(table), idx)
