@@ -7,6 +7,7 @@
     q, valid, dq_dp, dq_dparams = m.project(p, jac=True)
 """
 from . import ame, kb, ocam, pinhole, raytable  # noqa: F401  (registers the models)
+from . import traced  # noqa: F401  (registers the traced truth lens)
 from .ame import AmeModel
 from .base import LensModel, Rays, model_class, point_zenith_deg, registered_models
 from .errors import HhcalError, LensFileError
@@ -15,9 +16,10 @@ from .lensfile import builtin, builtin_names, dumps, from_dict, load, loads, res
 from .ocam import OcamModel
 from .pinhole import PinholeModel
 from .raytable import RayTableModel
+from .traced import TracedModel
 
 __all__ = [
-    "AmeModel", "KbModel", "OcamModel", "PinholeModel", "RayTableModel", "LensModel", "Rays",
+    "AmeModel", "KbModel", "OcamModel", "PinholeModel", "RayTableModel", "TracedModel", "LensModel", "Rays",
     "HhcalError", "LensFileError", "load", "loads", "save", "dumps", "builtin", "builtin_names", "resolve",
     "scale", "from_dict", "to_dict", "model_class", "registered_models", "point_zenith_deg",
 ]

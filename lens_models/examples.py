@@ -29,6 +29,10 @@ def example_lens(name: str):
     if name == "pinhole":
         return PinholeModel((1280, 960), (642.3, 481.1), 812.4, 809.9, [-0.21, 0.061, 3.1e-4, -2.2e-4, -0.0071],
                             40.0, name="example_pinhole")
+    if name == "traced":
+        from .traced import example
+
+        return example()
     if name == "raytable":
         return raytable_from(builtin("pancam_strong").scaled(0.5), wobble_deg=0.05, name="example_raytable")
     raise KeyError(name)
@@ -47,7 +51,7 @@ def pixels_in_view(m, n: int, rng, edge_margin: float = 1e-6):
     """Random pixels inside the image circle (uniform in the ideal disc) including its edge."""
     from .radial import RadialModel
 
-    if isinstance(m, RadialModel):
+    if isinstance(m, RadialModel) or (hasattr(m, "rho_max") and hasattr(m, "from_ideal")):   # radial, or a symmetric traced lens
         rho = m.rho_max * np.sqrt(rng.uniform(0, 1, n)) * (1 - edge_margin)
         rho[:8] = m.rho_max * (1 - edge_margin) * np.linspace(0, 1, 8)
         phi = rng.uniform(0, 2 * np.pi, n)

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from . import prescription as presc_mod
-from .base import LensModel, register
+from .base import LensModel, file_floats, register
 from .errors import LensFileError
 from .ops import NUMPY
 from .prescription import Prescription
@@ -241,6 +241,8 @@ class TracedModel(LensModel):
     meridian_d = property(lambda self: self._radial("meridian_d"))
     zenith = property(lambda self: self._radial("zenith"))
     ifov = property(lambda self: self._radial("ifov"))
+    from_ideal = property(lambda self: self._radial("from_ideal"))
+    to_ideal = property(lambda self: self._radial("to_ideal"))
 
     @property
     def affine(self):
@@ -252,10 +254,15 @@ class TracedModel(LensModel):
     def params(self):
         return np.zeros(0)
 
-    def with_params(self, params, check=False):
+    def with_params(self, params, check=False, max_zenith_deg=None):
         if np.asarray(params).size:
-            raise TypeError("traced is a truth lens: it has no parameters")
-        return self
+            raise ValueError("traced is a truth lens: it has no parameters")
+        if max_zenith_deg is None or float(max_zenith_deg) == self.max_zenith_deg:
+            return self
+        return with_prescription(self, self.prescription, max_zenith_deg=max_zenith_deg, check=check)
+
+    def param_groups(self):
+        return {}       # a truth lens: its prescription is not a fitted vector
 
     # --- unproject ------------------------------------------------------------------------------
     def unproject_components(self, u, v, ops=NUMPY):
@@ -421,8 +428,22 @@ class TracedModel(LensModel):
         return type(self)(size, center, self.max_zenith_deg, self.prescription, self.pitch / s, self.image_plane_shift_mm,
                           self.sampling, self.f_number, self.focus_mm, self.clip, name)
 
-    def to_dict(self):
+    # the lens-file schema (SPEC 3.1): the model's own keys
+    @classmethod
+    def file_keys(cls):
+        return {"center"}, "traced", set(TABLE_KEYS)
+
+    def to_file_dict(self):
         return to_lens_dict(self)
+
+    to_dict = to_file_dict
+
+    @classmethod
+    def from_file_dict(cls, d, table, image_size, common, source="lens"):
+        center = None
+        if "center" in d:
+            center = file_floats(d["center"], "center", 2)
+        return from_lens_dict(image_size, center, table, source, **common)
 
     def __repr__(self):
         kind = "symmetric" if self.symmetric else "decentred/tilted"
@@ -504,10 +525,32 @@ def to_lens_dict(m: TracedModel) -> dict:
     return {"center": m.center.tolist(), "traced": tab}
 
 
-def with_prescription(m: TracedModel, presc: Prescription, name=None) -> TracedModel:
+def shared_lenses_dir() -> Path:
+    """../shared/data/lenses beside the repository (or $HHCAL_SHARED/data/lenses)."""
+    import os
+
+    root = Path(__file__).resolve().parents[1]
+    return Path(os.environ.get("HHCAL_SHARED", root.parent / "shared")) / "data" / "lenses"
+
+
+def example(max_zenith_deg: float = 75.0, size: int = 1024, pitch_mm: float = 0.023):
+    """The Fisheye-Nikkor 6 mm of ../shared as a traced lens, for tests and benchmarks.
+
+    The generic model tests project points 30 mm from a ray's origin; that is where the chief
+    rays of this lens meet their caustic at about 80 degrees (15.6 mm from the origin at 60, 27
+    at 80, 76 at 110), and a point on the caustic lies on two rays at once, so the example stops
+    at 75 degrees; tests/test_traced.py covers the whole field."""
+    f = shared_lenses_dir() / "nikkor_6mm_f2.8.toml"
+    if not f.is_file():
+        raise LensFileError(f"{f}: no such prescription file (the traced example needs ../shared)")
+    return TracedModel((size, size), None, max_zenith_deg, presc_mod.load(f), pitch_mm, name="example_traced")
+
+
+def with_prescription(m: TracedModel, presc: Prescription, name=None, max_zenith_deg=None, check=True) -> TracedModel:
     """The same lens file settings with another prescription (e.g. a tolerance draw)."""
-    return TracedModel(m.image_size, m.center, m.max_zenith_deg, presc, m.pitch, m.image_plane_shift_mm, m.sampling,
-                       m.f_number, m.focus_mm, m.clip, name=m.name if name is None else name)
+    return TracedModel(m.image_size, m.center, m.max_zenith_deg if max_zenith_deg is None else max_zenith_deg, presc,
+                       m.pitch, m.image_plane_shift_mm, m.sampling, m.f_number, m.focus_mm, m.clip,
+                       name=m.name if name is None else name, check=check)
 
 
 __all__ = ["TracedModel", "from_lens_dict", "to_lens_dict", "with_prescription", "resolve_prescription", "replace"]

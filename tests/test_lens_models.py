@@ -13,8 +13,8 @@ MODELS = lm.registered_models()
 CALIB = [n for n in MODELS if lm.model_class(n).calibratable]
 
 
-def test_registry_has_the_five_models():
-    assert set(MODELS) == {"ocam", "ame", "kb", "pinhole", "raytable"}
+def test_registry_has_the_six_models():
+    assert set(MODELS) == {"ocam", "ame", "kb", "pinhole", "raytable", "traced"}
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -363,7 +363,8 @@ def test_builtins_and_resolve():
 # --- the model API (lens_models.base): what calib, reports and harness ask of a model ----------
 
 # slots held by a gauge or a convention (SPEC 2.1: e = 0 rotation gauge, a1 = 0; SPEC 2.2: z_a = 0)
-GAUGE_SLOTS = {"ocam": {"e", "a1"}, "ame": {"e", "a1", "z_a"}, "kb": set(), "pinhole": set(), "raytable": set()}
+GAUGE_SLOTS = {"ocam": {"e", "a1"}, "ame": {"e", "a1", "z_a"}, "kb": set(), "pinhole": set(), "raytable": set(),
+               "traced": set()}
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -446,4 +447,4 @@ def test_lens_file_keys_declared_by_the_model(name):
     body = m.to_file_dict()
     assert set(body) - {table} <= top
     if table:
-        assert set(body[table]) == tkeys
+        assert set(body[table]) <= tkeys      # optional keys (traced: focus_mm, f_number) only when set
