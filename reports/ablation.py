@@ -1,4 +1,4 @@
-"""The ablation report: figures and report.md from a sweep's results table (harness.ablate).
+"""The ablation report: figures and report.md from a sweep's results table (harness.sweep).
 
     write_ablation_report(out_dir, info, results_df) -> {"headline": [...], "crossings": [...], ...}
 

@@ -17,7 +17,10 @@ import pytest
 
 import lens_models as lm
 from common.atomic import atomic_write_text
-from harness import ablate
+from harness.sweep.cells import expand
+from harness.sweep.factors import FACTORS, SweepError
+from harness.sweep.runner import run_sweep
+from harness.sweep.spec import load_sweep, parse_sweep
 from harness.cli import main as hhcal
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +33,7 @@ def sweep_text(factors: str, extra: str = "", seeds="[1, 2]") -> str:
 
 
 def parse(text, folder=None):
-    return ablate.parse_sweep(text, "test.toml", folder or ROOT)
+    return parse_sweep(text, "test.toml", folder or ROOT)
 
 
 # --- a deterministic stand-in for the study (importable by spawned and Dask workers) -------------
@@ -91,8 +94,8 @@ TOY = sweep_text("shift_scale = [0.0, 1.0, 2.0]\ncentral_order = [3, 4]")
     (sweep_text("").replace("[factors]", "[[parts]]\nname = 'a'\nshift = 1"), "unknown key 'shift'"),
 ])
 def test_bad_sweeps_rejected_with_one_line(text, why):
-    with pytest.raises(ablate.SweepError) as e:
-        ablate.expand(parse(text))
+    with pytest.raises(SweepError) as e:
+        expand(parse(text))
     msg = str(e.value)
     assert why in msg and "\n" not in msg, msg
 
@@ -110,10 +113,10 @@ def test_parts_share_cells_and_run_them_once(tmp_path):
     text = sweep_text("").replace("[factors]", "[[parts]]\nname = 'a'\n[parts.factors]\nshift_scale = [0.0, 1.0]\n"
                                   "[[parts]]\nname = 'b'\nshift_scale = 1.0\n[parts.factors]\ncentral_order = [4, 5]")
     sw = parse(text)
-    cells = ablate.expand(sw)
+    cells = expand(sw)
     assert [c.part for c in cells] == ["a"] * 4 + ["b"] * 4
     assert cells[2].id == cells[4].id and cells[3].id == cells[5].id      # shift 1, order 4 (the default) in both
-    info = ablate.run_sweep(sw, tmp_path, workers=1, cell_fn=toy_cell, quiet=True)
+    info = run_sweep(sw, tmp_path, workers=1, cell_fn=toy_cell, quiet=True)
     assert info["cells"] == 6 and info["ran"] == 6 and calls(tmp_path) == 6
     df = pd.read_csv(tmp_path / "results.csv")
     assert list(df["part"]) == ["a"] * 4 + ["b"] * 4 and len(pd.read_csv(tmp_path / "timings.csv")) == 6
@@ -124,7 +127,7 @@ def test_parts_share_cells_and_run_them_once(tmp_path):
 def test_pose_factors_near_far_and_uniform():
     sw = parse(sweep_text("pose_mode = ['uniform', 'near_far']\ndistance_mm = [[500.0, 4000.0], "
                           "[[400.0, 700.0], [3000.0, 6000.0]]]\nn_poses = [12]", seeds="[1]"))
-    cells = ablate.expand(sw)
+    cells = expand(sw)
     p = [c.study["scene"]["poses"] for c in cells]
     assert p[0]["mode"] == "uniform" and p[0]["distance_mm"] == [500.0, 4000.0] and p[0]["count"] == 12
     assert p[1]["distance_mm"] == [400.0, 6000.0]                         # the hull of the ranges
@@ -137,29 +140,29 @@ def test_pose_factors_near_far_and_uniform():
 
 def test_rho_s_fixed_is_the_truth_value_and_number_is_used():
     sw = parse(sweep_text("rho_s = ['optimised', 'fixed', 150.0]", seeds="[1]"))
-    c = ablate.expand(sw)
+    c = expand(sw)
     assert "rho_s" not in c[0].study["calib"].get("ame", {})
     assert c[1].study["calib"]["ame"]["rho_s"] == lm.resolve("pancam_like@0.25").rho_s
     assert c[2].study["calib"]["ame"]["rho_s"] == 150.0
 
 
 def test_ame_variant_maps_to_calib_options():
-    c = ablate.expand(parse(sweep_text("ame_variant = ['both', 'pupil', 'hh']", seeds="[1]")))
+    c = expand(parse(sweep_text("ame_variant = ['both', 'pupil', 'hh']", seeds="[1]")))
     assert [x.study["calib"].get("ame", {}) for x in c] == [{}, {"hh": False}, {"pupil": False}]
 
 
 # --- cell ids -------------------------------------------------------------------------------------
 
 def test_cell_ids_are_content_addressed(tmp_path):
-    a = ablate.expand(parse(TOY))
-    assert [c.id for c in a] == [c.id for c in ablate.expand(parse(TOY))]
+    a = expand(parse(TOY))
+    assert [c.id for c in a] == [c.id for c in expand(parse(TOY))]
     assert len({c.id for c in a}) == len(a) == 12
-    assert [c.id for c in ablate.expand(parse(TOY.replace("[0.0, 1.0, 2.0]", "[0, 1, 2]")))] == [c.id for c in a]
+    assert [c.id for c in expand(parse(TOY.replace("[0.0, 1.0, 2.0]", "[0, 1, 2]")))] == [c.id for c in a]
     shutil.copy(SCENE, tmp_path / "moved.toml")                 # the same scene elsewhere: same cells
-    moved = ablate.expand(parse(TOY.replace(str(SCENE), "moved.toml"), tmp_path))
+    moved = expand(parse(TOY.replace(str(SCENE), "moved.toml"), tmp_path))
     assert [c.id for c in moved] == [c.id for c in a]
     (tmp_path / "moved.toml").write_text(SCENE.read_text().replace("square_mm = 100.0", "square_mm = 90.0"))
-    changed = ablate.expand(parse(TOY.replace(str(SCENE), "moved.toml"), tmp_path))
+    changed = expand(parse(TOY.replace(str(SCENE), "moved.toml"), tmp_path))
     assert not {c.id for c in changed} & {c.id for c in a}
     assert a[0].seed == 1 and a[1].seed == 2 and a[0].levels == a[1].levels   # seeds innermost
 
@@ -168,26 +171,26 @@ def test_cell_ids_are_content_addressed(tmp_path):
 
 def test_interrupted_sweep_resumes_to_the_same_table(tmp_path):
     sw = parse(TOY)
-    full = ablate.run_sweep(sw, tmp_path / "full", workers=1, cell_fn=toy_cell, quiet=True, report=False)
+    full = run_sweep(sw, tmp_path / "full", workers=1, cell_fn=toy_cell, quiet=True, report=False)
     assert full["done"] == 12 and calls(tmp_path / "full") == 12
-    part = ablate.run_sweep(sw, tmp_path / "part", workers=1, cell_fn=toy_cell, max_cells=5, quiet=True, report=False)
+    part = run_sweep(sw, tmp_path / "part", workers=1, cell_fn=toy_cell, max_cells=5, quiet=True, report=False)
     assert part["done"] == 5 and len(pd.read_csv(tmp_path / "part" / "results.csv")) == 5
-    rest = ablate.run_sweep(sw, tmp_path / "part", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    rest = run_sweep(sw, tmp_path / "part", workers=2, cell_fn=toy_cell, quiet=True, report=False)
     assert rest["ran"] == 7 and calls(tmp_path / "part") == 12           # finished cells never recomputed
-    again = ablate.run_sweep(sw, tmp_path / "part", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    again = run_sweep(sw, tmp_path / "part", workers=2, cell_fn=toy_cell, quiet=True, report=False)
     assert again["ran"] == 0
     assert (tmp_path / "full" / "results.csv").read_bytes() == (tmp_path / "part" / "results.csv").read_bytes()
 
 
 def test_killed_worker_fails_its_cell_then_resume_completes(tmp_path):
     sw = parse(sweep_text("shift_scale = [0.0, 1.0]", seeds="[12, 13]"))
-    first = ablate.run_sweep(sw, tmp_path / "o", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    first = run_sweep(sw, tmp_path / "o", workers=2, cell_fn=toy_cell, quiet=True, report=False)
     assert first["failed"] and first["done"] < 4
     for cid in first["failed"]:
         assert (tmp_path / "o" / "cells" / cid / "error.txt").exists()
-    second = ablate.run_sweep(sw, tmp_path / "o", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    second = run_sweep(sw, tmp_path / "o", workers=2, cell_fn=toy_cell, quiet=True, report=False)
     assert second["done"] == 4 and not second["failed"]
-    ref = ablate.run_sweep(sw, tmp_path / "ref", workers=1, cell_fn=_no_crash_cell, quiet=True, report=False)
+    ref = run_sweep(sw, tmp_path / "ref", workers=1, cell_fn=_no_crash_cell, quiet=True, report=False)
     assert ref["done"] == 4
     assert (tmp_path / "o" / "results.csv").read_bytes() == (tmp_path / "ref" / "results.csv").read_bytes()
 
@@ -199,10 +202,10 @@ def _no_crash_cell(study, cell_dir):
 
 
 def test_results_table_is_tidy_and_timings_are_apart(tmp_path):
-    ablate.run_sweep(parse(TOY), tmp_path, workers=1, cell_fn=toy_cell, quiet=True)
+    run_sweep(parse(TOY), tmp_path, workers=1, cell_fn=toy_cell, quiet=True)
     df = pd.read_csv(tmp_path / "results.csv")
     assert len(df) == 12 and df["cell_id"].is_unique
-    for col in (*ablate.FACTORS, "seed", "rms_central", "rms_ame", "angle_p95_deg_ocam", "angle_p95_deg_ame"):
+    for col in (*FACTORS, "seed", "rms_central", "rms_ame", "angle_p95_deg_ocam", "angle_p95_deg_ame"):
         assert col in df, col
     assert not [c for c in df if "total_s" in c or "timing" in c]
     assert len(pd.read_csv(tmp_path / "timings.csv")) == 12
@@ -237,7 +240,7 @@ def shift_sweep(tmp_path_factory):
         '"pancam_like"', '"lens.toml"')
     (tmp / "sweep.toml").write_text(text)
     rc = hhcal(["ablate", "--sweep", str(tmp / "sweep.toml"), "--out", str(tmp / "out"), "--workers", "2", "--quiet"])
-    return ablate.load_sweep(tmp / "sweep.toml"), tmp, rc
+    return load_sweep(tmp / "sweep.toml"), tmp, rc
 
 
 def test_pipeline_shift_zero_matches_central_and_central_error_grows(shift_sweep):
@@ -264,7 +267,7 @@ def test_dask_local_cluster_matches_local_pool(shift_sweep, tmp_path):
     distributed = pytest.importorskip("distributed")
     sw, tmp, _ = shift_sweep
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
-        d = ablate.run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, quiet=True)
+        d = run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, quiet=True)
     assert d["done"] == 4 and not d["failed"]
     assert (tmp_path / "dask" / "results.csv").read_bytes() == (tmp / "out" / "results.csv").read_bytes()
 
@@ -272,11 +275,11 @@ def test_dask_local_cluster_matches_local_pool(shift_sweep, tmp_path):
 def test_dask_path_runs_toy_cells_like_the_pool(tmp_path):
     distributed = pytest.importorskip("distributed")
     sw = parse(TOY)
-    ablate.run_sweep(sw, tmp_path / "pool", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+    run_sweep(sw, tmp_path / "pool", workers=2, cell_fn=toy_cell, quiet=True, report=False)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
-        part = ablate.run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
+        part = run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
                                 max_cells=4, quiet=True, report=False)
-        rest = ablate.run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
+        rest = run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
                                 quiet=True, report=False)
     assert part["ran"] == 4 and rest["ran"] == 8 and not rest["failed"]
     assert (tmp_path / "pool" / "results.csv").read_bytes() == (tmp_path / "dask" / "results.csv").read_bytes()
@@ -284,7 +287,7 @@ def test_dask_path_runs_toy_cells_like_the_pool(tmp_path):
 
 @pytest.mark.parametrize("name", ["ablation_default.toml", "ablation_ci.toml"])
 def test_shipped_sweeps_expand(name, capsys):
-    sw = ablate.load_sweep(ROOT / "scenes" / name)
-    cells = ablate.expand(sw)
+    sw = load_sweep(ROOT / "scenes" / name)
+    cells = expand(sw)
     assert len(cells) == sw.n_combinations * len(sw.seeds)
     assert all(c.study["corners"] == "truth" for c in cells)     # no rendering: fits the make target's budget
