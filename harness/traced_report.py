@@ -1,0 +1,86 @@
+"""Physical facts of a traced lens (issue 15): what `hhcal lens` prints and plots for it.
+
+Paraxial: effective and back focal length, stop, paraxial image plane and entrance pupil.
+Chief rays (meridional, infinity focus, the lens file's image plane): image height against
+field angle beside f * theta, the entrance pupil (where the object-space chief ray crosses
+the axis, lens-frame z and its shift toward the object in the camera frame), and the
+meridional caustic (envelope) of the object-space chief rays. For a decentred / tilted
+prescription the facts are those of its nominal (centred) design.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+FIELDS_DEG = (1, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 110)
+
+
+def _fields(m):
+    f = [x for x in FIELDS_DEG if x <= m.max_zenith_deg]
+    if m.max_zenith_deg not in f:
+        f.append(m.max_zenith_deg)
+    return f
+
+
+def facts_text(m) -> str:
+    f = m.facts(_fields(m))
+    pr = m.prescription
+    lines = [f"  prescription: {pr.name or '?'} ({len(pr.surfaces)} surfaces, "
+             f"{'rotationally symmetric' if pr.symmetric else 'decentred / tilted: facts of its nominal design'})"
+             + (f", {pr.path}" if pr.path else ""),
+             f"  effective focal length (paraxial)  {f['efl_mm']:.6f} mm",
+             f"  back focal length                  {f['bfl_mm']:.6f} mm",
+             f"  aperture stop vertex               z = {f['stop_z_mm']:.4f} mm (semi-diameter {f['stop_semi_diameter_mm']:g} mm)",
+             f"  paraxial image plane               z = {f['paraxial_image_z_mm']:.6f} mm; image plane in use "
+             f"z = {f['image_plane_z_mm']:.6f} mm",
+             f"  paraxial entrance pupil            z = {f['entrance_pupil_z_mm']:.4f} mm (the camera-frame origin)",
+             f"  pixel pitch {m.pitch:g} mm, sampling {m.sampling!r}",
+             "  chief rays (lens-frame z from the vertex of surface 1; pupil shift = toward the object):",
+             "   field deg   image h mm   f*theta mm     rho px   pupil z mm   shift mm   caustic x, z mm"]
+    for i, th in enumerate(f["field_deg"]):
+        shift = f["entrance_pupil_z_mm"] - f["pupil_z_mm"][i]
+        lines.append(f"  {th:9.2f}   {f['image_height_mm'][i]:10.5f}   {f['f_theta_mm'][i]:10.5f}   "
+                     f"{f['image_height_mm'][i] / m.pitch:8.2f}   {f['pupil_z_mm'][i]:10.4f}   {shift:8.4f}   "
+                     f"({f['caustic_x_mm'][i]:8.3f}, {f['caustic_z_mm'][i]:7.3f})")
+    return "\n".join(lines)
+
+
+def plot_facts(m, path) -> Path:
+    """Image height vs field with f*theta, pupil position vs field, and the caustic with the
+    object-space chief rays, in one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    th = np.linspace(0.5, m.max_zenith_deg, 120)
+    f = m.facts(th)
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
+    ax[0].plot(th, f["image_height_mm"], label="chief ray")
+    ax[0].plot(th, f["f_theta_mm"], "--", label=f"f theta, f = {f['efl_mm']:.3f} mm")
+    ax[0].set(xlabel="field angle (deg)", ylabel="image height (mm)", title="image height")
+    ax[0].legend()
+    ax[1].plot(th, f["pupil_z_mm"])
+    ax[1].axhline(f["entrance_pupil_z_mm"], color="gray", lw=0.8, ls=":", label="paraxial entrance pupil")
+    ax[1].set(xlabel="field angle (deg)", ylabel="lens-frame z (mm)", title="entrance pupil (axis crossing)")
+    ax[1].legend()
+    # object-space chief rays every 10 deg from the axis crossing outward, and the caustic
+    for t in np.arange(10, m.max_zenith_deg + 1e-9, 10):
+        w = m.w_of_field(np.radians([t]))
+        p, d, _ = m.nominal_system.to_object(w, 0.0 * w)
+        s = np.linspace(0, 120, 2)
+        ax[2].plot(p[0][0] + s * d[0][0], p[2][0] + s * d[2][0], color="0.75", lw=0.7)
+    ax[2].plot(f["caustic_x_mm"], f["caustic_z_mm"], "r", label="caustic")
+    ax[2].plot(np.zeros_like(th), f["pupil_z_mm"], "b", lw=2, label="pupil (axis crossings)")
+    ax[2].set(xlabel="lens-frame x (mm)", ylabel="lens-frame z (mm)", title="object-space chief rays")
+    ax[2].set_aspect("equal", adjustable="datalim")
+    ax[2].invert_yaxis()
+    ax[2].legend(loc="lower left")
+    fig.suptitle(f"{m.prescription.name or m.name}: traced chief rays")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
