@@ -4,16 +4,23 @@
 
 Writes R.toml (the lens with its [fit] table), R.poses.csv and R.residuals.csv. Bad input and
 a fit that did not converge end with a one-line reason and a non-zero exit; nothing is written.
+An output that is the corners table itself or a data set's file is refused before the fit; the
+three files are written under temporary names and renamed into place together, so a failed
+write (a read-only folder, a full disk) leaves neither new files nor a mix of old and new.
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 from .api import calibrate
 from .checks import MODELS
-from .result import write_result
+from .result import _sidecars, write_result
 from .solver import LOSSES
+from common.outputs import check_output_files
 from common.tables import read_corners
 
 
@@ -36,8 +43,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    corners = read_corners(args.corners)
     out = Path(args.out) if args.out else Path(args.corners).with_suffix(f".{args.model}.toml")
+    check_output_files([out, *_sidecars(out)], inputs=[args.corners])
+    corners = read_corners(args.corners)
     opts = dict(loss=args.loss, f_scale=args.f_scale, max_iter=args.max_iter, progress=not args.quiet,
                 center_search=not args.no_center_search)
     if args.board_affine:
@@ -45,7 +53,7 @@ def run(args) -> int:
     if args.model == "ame":
         opts.update(rho_s=args.rho_s, pupil_bound_mm=args.pupil_bound_mm, nested=not args.no_nested)
     result = calibrate(corners, args.model, tuple(args.image_size), order=args.order, **opts)
-    write_result(result, out)
+    write_result_together(result, out)
     f = result.fit
     print(f"{args.model}: rms {f['rms_coord']:.4f} px per coordinate, {f['rms_point']:.4f} px per point, "
           f"{f['n_points']} corners, {f['iterations']} iterations, {f['seconds']:.2f} s -> {out}")
@@ -53,3 +61,20 @@ def run(args) -> int:
         print(f["verdict"])
     sys.stdout.flush()
     return 0
+
+
+def write_result_together(result, out: Path) -> None:
+    """write_result under a temporary stem beside `out`, then the three renamed (the lens last)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".toml", dir=out.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    staged = [*_sidecars(tmp), tmp]
+    try:
+        write_result(result, tmp)
+        for src, dst in zip(staged, [*_sidecars(out), out]):
+            os.replace(src, dst)
+    finally:
+        for f in staged:
+            with contextlib.suppress(FileNotFoundError):
+                f.unlink()

@@ -41,6 +41,16 @@ def _read(path, columns, what) -> pd.DataFrame:
     return df
 
 
+def _int_column(df: pd.DataFrame, c: str, path) -> None:
+    """Cast an id column to int, refusing values that are not whole numbers (1.5 is not pose 1)."""
+    x = df[c].to_numpy(dtype=float)
+    bad = ~(np.isfinite(x) & (x == np.round(x)))
+    if bad.any():
+        i = int(np.nonzero(bad)[0][0])
+        raise TableError(f"{path}: column {c} must hold whole numbers, got {df[c].iloc[i]!r} at row {i + 2}")
+    df[c] = df[c].astype(int)
+
+
 def read_corners(path, require_finite: bool = True) -> pd.DataFrame:
     """Read any corners table; NaNs in the core columns are an error unless allowed."""
     df = _read(path, CORNER_COLUMNS, "corners")
@@ -49,8 +59,8 @@ def read_corners(path, require_finite: bool = True) -> pd.DataFrame:
         if bad.any():
             i = int(np.nonzero(bad)[0][0])
             raise TableError(f"{path}: {int(bad.sum())} rows with NaN or inf in {', '.join(CORNER_COLUMNS)} (first at row {i + 2})")
-    df["pose"] = df["pose"].astype(int)
-    df["corner"] = df["corner"].astype(int)
+    _int_column(df, "pose", path)
+    _int_column(df, "corner", path)
     dup = df.duplicated(["pose", "corner"])
     if dup.any():
         r = df[dup].iloc[0]
@@ -66,7 +76,7 @@ def write_table(df: pd.DataFrame, path) -> None:
 
 def read_poses(path) -> pd.DataFrame:
     df = _read(path, POSE_COLUMNS, "poses")
-    df["pose"] = df["pose"].astype(int)
+    _int_column(df, "pose", path)
     return df
 
 

@@ -5,11 +5,16 @@
     img = read_image(ds.image_paths[0])  # float32 (H, W) grey in [0, 1]
     ds.truth[ds.truth.visible == 1]      # exact corner projections (NaN u, v where unseen)
 
+load_dataset checks what it reads: every file the manifest lists must have the hash the render
+wrote (a damaged, truncated or replaced image is refused with its name, never read as an image
+without a board), and every file it opens must be listed.
+
 read_image takes EXR (OpenEXR package: opencv's wheel cannot read EXR) or PNG/JPG (8 or 16
 bit, colour converted to grey), and raises a one-line HhcalError for anything unreadable.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,6 +105,32 @@ class Dataset:
         return self.truth[self.truth["visible"] == 1]
 
 
+def sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def verify_files(path, manifest: dict, needed=()) -> None:
+    """DatasetError naming the first file that is missing, unlisted or not the one the render wrote."""
+    path = Path(path)
+    files = manifest.get("files") if isinstance(manifest, dict) else None
+    if not isinstance(files, dict) or not files:
+        raise DatasetError(f"{path / 'manifest.json'}: lists no file hashes (not a complete data set: render it again)")
+    for name in needed:
+        if name not in files:
+            raise DatasetError(f"{path / name}: not listed in the manifest (a file the render did not write)")
+    for name, digest in files.items():
+        f = path / name
+        if not f.is_file():
+            raise DatasetError(f"{f}: missing from the data set (render it again)")
+        if sha256(f) != digest:
+            raise DatasetError(f"{f}: damaged or replaced (its hash differs from the manifest's; render the data "
+                               "set again)")
+
+
 def load_dataset(path) -> Dataset:
     """Open a complete data set folder (SPEC 5); images are the EXRs, in pose order."""
     from common.tables import read_corners, read_poses
@@ -114,12 +145,14 @@ def load_dataset(path) -> Dataset:
         manifest = json.loads(man_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{man_path}: unreadable manifest ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != "hhcal-dataset":
+        raise DatasetError(f"{man_path}: not an hhcal data set manifest")
+    tables = ["lens.toml", "scene.toml", "poses.csv", "truth.csv"]
+    verify_files(path, manifest, tables)
     lens = lm.load(path / "lens.toml")
     scene = load_scene(path / "scene.toml")
     poses = read_poses(path / "poses.csv")
     truth = read_corners(path / "truth.csv", require_finite=False)
     images = [path / "images" / f"pose_{int(k):03d}.exr" for k in poses["pose"]]
-    missing = [p for p in images if not p.is_file()]
-    if missing:
-        raise DatasetError(f"{path}: missing image {missing[0].relative_to(path)}")
+    verify_files(path, manifest, [p.relative_to(path).as_posix() for p in images])
     return Dataset(path, lens, scene, poses, truth, images, manifest)

@@ -25,6 +25,7 @@ noise (noise), clipping to [0, 1] when any noise is on, quantisation to bit_dept
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -39,8 +40,10 @@ import pandas as pd
 import lens_models as lm
 from common.atomic import atomic_path, atomic_write_text
 from common.errors import HhcalError
+from common.outputs import LOCK, OutputError, check_output_dir
 
 from . import sensor as hs
+from .dataset import DatasetError, sha256, verify_files
 from scenes.scene import Scene, load_scene
 from scenes.poses import corner_visibility, generate_poses
 
@@ -165,12 +168,7 @@ def truth_table(lens, scene: Scene, poses: pd.DataFrame) -> pd.DataFrame:
         "visible": in_sensor.ravel().astype(int), "in_sensor": in_sensor.ravel().astype(int)})
 
 
-def _sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+
 
 
 def versions() -> dict:
@@ -212,10 +210,13 @@ def cached(out_dir: Path, key: str) -> bool:
         man = json.loads((out_dir / MANIFEST).read_text())
     except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
         return False
-    if man.get("cache_key") != key:
+    if not isinstance(man, dict) or man.get("cache_key") != key:
         return False
-    files = man.get("files", {})
-    return bool(files) and all((out_dir / f).is_file() and _sha256(out_dir / f) == h for f, h in files.items())
+    try:
+        verify_files(out_dir, man, _output_names(int(man.get("poses", 0))))
+    except (DatasetError, TypeError, ValueError):
+        return False
+    return True
 
 
 def _progress(msg: str, enabled: bool) -> None:
@@ -223,13 +224,101 @@ def _progress(msg: str, enabled: bool) -> None:
         print(msg, file=sys.stderr, flush=True)
 
 
-def _clear(out_dir: Path) -> None:
-    """Make a previous (other) data set in out_dir visibly incomplete before overwriting it."""
-    (out_dir / MANIFEST).unlink(missing_ok=True)
+# --- one writer at a time, nothing partial (issue 20) ----------------------------------------
+
+class RenderBusy(HhcalError):
+    """Another render holds the output folder."""
+
+
+@contextlib.contextmanager
+def render_lock(out_dir: Path):
+    """Hold the folder's lock file for the duration of a render, or refuse at once.
+
+    flock: the kernel drops the lock when its process ends, however it ends, so the lock of a
+    killed render is free at once (its stale file is simply taken over). The file is removed on
+    release; a render that opened it just before is told apart by its inode and opens it again."""
+    import fcntl
+
+    path = out_dir / LOCK
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "unknown process"
+            os.close(fd)
+            raise RenderBusy(f"{out_dir}: another render is writing this folder ({holder}); wait for it to end "
+                             "or render into another folder") from None
+        try:
+            mine = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            mine = False
+        if mine:
+            break
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {platform.node()} since "
+                  f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n".encode(), 0)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        os.close(fd)
+
+
+def _output_names(n: int) -> list:
+    return ["lens.toml", "scene.toml", "poses.csv", "truth.csv"] + \
+        [f"images/pose_{k:03d}.{ext}" for k in range(n) for ext in ("exr", "png")]
+
+
+def _own_path(out_dir: Path, p: Path) -> bool:
+    """True when p is a file a render of out_dir writes or replaces."""
+    try:
+        rel = Path(os.path.realpath(p)).relative_to(os.path.realpath(out_dir))
+    except ValueError:
+        return False
+    return rel.as_posix() in ("lens.toml", "scene.toml", "poses.csv", "truth.csv", MANIFEST, LOCK) or \
+        rel.parts[0] == "images" or rel.parts[0].startswith(".staging")
+
+
+def _check_inputs_outside(out_dir: Path, lens_spec, scene_spec) -> None:
+    """Refuse a lens or scene file that this render would overwrite (e.g. --lens D/lens.toml --out D)."""
+    for what, spec in (("lens", lens_spec), ("scene", scene_spec)):
+        if not isinstance(spec, (str, os.PathLike)):
+            continue
+        p = Path(spec)
+        if not p.is_file() and "@" in p.name:               # name@scale of a lens file
+            p = p.with_name(p.name.rsplit("@", 1)[0])
+        if p.is_file() and _own_path(out_dir, p):
+            raise OutputError(f"{spec}: this {what} file is one the render of {out_dir} writes; copy it out of "
+                              "the folder first (the data set's lens is already scaled by render.image_scale)")
+
+
+def _sweep_stale(out_dir: Path) -> None:
+    """Staging folders of renders that were killed (the lock is ours, so none is live)."""
+    import shutil
+
+    for d in out_dir.glob(".staging-*"):
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _commit(stage: Path, out_dir: Path, names: list, manifest: dict) -> None:
+    """Move the staged files into place, then the manifest (last: the set is complete only then)."""
+    import shutil
+
+    (out_dir / MANIFEST).unlink(missing_ok=True)          # from here the folder reads as incomplete
+    keep = set(names)
     img = out_dir / "images"
     if img.is_dir():
         for f in img.glob("pose_*.*"):
-            f.unlink()
+            if f"images/{f.name}" not in keep:
+                f.unlink()
+    img.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        os.replace(stage / name, out_dir / name)
+    shutil.rmtree(stage, ignore_errors=True)
+    atomic_write_text(out_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n")
 
 
 def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool = False) -> Path:
@@ -237,54 +326,80 @@ def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool =
 
     lens: a LensModel or a spec for lens_models.resolve (None: the scene's `lens`); scene: a
     Scene or a scene file path.
+
+    One render at a time per folder (a lock file; a second is refused with its holder). Every
+    file is written into a staging folder first and hashed there; only a render that finished
+    moves its files into place and writes the manifest, so a failed or killed render leaves the
+    previous data set (or nothing) behind, and a folder is never complete with mixed files.
     """
     t_start = time.perf_counter()
+    scene_spec = scene
     scene = load_scene(scene)
+    lens_spec = lens if lens is not None else scene.lens
     lens = scene.lens_for_render(lens)
+    scene.validate_render(lens)
     out_dir = Path(out_dir)
+    check_output_dir(out_dir, dataset_ok=True)
     key = cache_key(lens, scene)
-    if not force and cached(out_dir, key):
-        _progress(f"render: {out_dir} is up to date (cache key {key[:12]})", progress)
-        return out_dir
-    poses = generate_poses(scene, lens)
-    truth = truth_table(lens, scene, poses)
+    created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
-    _clear(out_dir)
-    atomic_write_text(out_dir / "lens.toml", lm.dumps(lens))
-    atomic_write_text(out_dir / "scene.toml", scene.to_toml())
-    from common.tables import write_table
-    from common.rotations import rodrigues_to_matrix
+    stage = None
+    try:
+        with render_lock(out_dir):
+            if not force and cached(out_dir, key):
+                _progress(f"render: {out_dir} is up to date (cache key {key[:12]})", progress)
+                return out_dir
+            _check_inputs_outside(out_dir, lens_spec, scene_spec)
+            _sweep_stale(out_dir)
+            t0 = time.perf_counter()
+            renderer = BoardRenderer(lens, scene)            # a bad variant fails here, before any file
+            t_setup = time.perf_counter() - t0
+            poses = generate_poses(scene, lens)
+            truth = truth_table(lens, scene, poses)
+            stage = out_dir / f".staging-{os.getpid()}"
+            (stage / "images").mkdir(parents=True)
+            from common.rotations import rodrigues_to_matrix
+            from common.tables import write_table
 
-    write_table(poses, out_dir / "poses.csv")
-    write_table(truth, out_dir / "truth.csv")
-    t0 = time.perf_counter()
-    renderer = BoardRenderer(lens, scene)
-    t_setup = time.perf_counter() - t0
-    R = rodrigues_to_matrix(poses[["rx", "ry", "rz"]].to_numpy())
-    t = poses[["tx", "ty", "tz"]].to_numpy()
-    per_pose = []
-    n = len(poses)
-    for k in range(n):
-        t1 = time.perf_counter()
-        img = renderer.render(R[k], t[k], pose_seed(scene.seed, k))
-        img = apply_effects(img, scene.render, scene.seed, k)
-        write_exr(out_dir / "images" / f"pose_{k:03d}.exr", img)
-        write_png(out_dir / "images" / f"pose_{k:03d}.png", img)
-        per_pose.append(time.perf_counter() - t1)
-        vis = int(truth.loc[truth["pose"] == k, "visible"].sum())
-        _progress(f"render: pose {k + 1}/{n}  {per_pose[-1]:.2f} s  {vis}/{scene.board.n_corners} corners visible", progress)
-    files = ["lens.toml", "scene.toml", "poses.csv", "truth.csv"] + \
-        [f"images/pose_{k:03d}.{ext}" for k in range(n) for ext in ("exr", "png")]
-    manifest = {
-        "format": "hhcal-dataset", "cache_key": key, "lens": lens.name, "model": lens.model_name,
-        "scene": scene.name, "seed": scene.seed, "poses": n, "image_size": list(lens.image_size),
-        "spp": scene.render["spp"], "variant": renderer.mi.variant(), "versions": versions(),
-        "timings": {"total_s": time.perf_counter() - t_start, "setup_s": t_setup, "per_pose_s": per_pose},
-        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "host": {"cpus": os.cpu_count(), "machine": platform.machine()},
-        "files": {f: _sha256(out_dir / f) for f in files},
-    }
-    atomic_write_text(out_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+            atomic_write_text(stage / "lens.toml", lm.dumps(lens))
+            atomic_write_text(stage / "scene.toml", scene.to_toml())
+            write_table(poses, stage / "poses.csv")
+            write_table(truth, stage / "truth.csv")
+            R = rodrigues_to_matrix(poses[["rx", "ry", "rz"]].to_numpy())
+            t = poses[["tx", "ty", "tz"]].to_numpy()
+            per_pose = []
+            n = len(poses)
+            for k in range(n):
+                t1 = time.perf_counter()
+                img = renderer.render(R[k], t[k], pose_seed(scene.seed, k))
+                img = apply_effects(img, scene.render, scene.seed, k)
+                write_exr(stage / "images" / f"pose_{k:03d}.exr", img)
+                write_png(stage / "images" / f"pose_{k:03d}.png", img)
+                per_pose.append(time.perf_counter() - t1)
+                vis = int(truth.loc[truth["pose"] == k, "visible"].sum())
+                _progress(f"render: pose {k + 1}/{n}  {per_pose[-1]:.2f} s  {vis}/{scene.board.n_corners} corners "
+                          "visible", progress)
+            names = _output_names(n)
+            manifest = {
+                "format": "hhcal-dataset", "cache_key": key, "lens": lens.name, "model": lens.model_name,
+                "scene": scene.name, "seed": scene.seed, "poses": n, "image_size": list(lens.image_size),
+                "spp": scene.render["spp"], "variant": renderer.mi.variant(), "versions": versions(),
+                "timings": {"total_s": time.perf_counter() - t_start, "setup_s": t_setup, "per_pose_s": per_pose},
+                "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "host": {"cpus": os.cpu_count(), "machine": platform.machine()},
+                "files": {f: sha256(stage / f) for f in names},      # the bytes this render wrote
+            }
+            _commit(stage, out_dir, names, manifest)
+            stage = None
+    except BaseException:
+        import shutil
+
+        if stage is not None:
+            shutil.rmtree(stage, ignore_errors=True)
+        if created:
+            with contextlib.suppress(OSError):
+                out_dir.rmdir()                  # only if empty: a folder this failed render made
+        raise
     _progress(f"render: wrote {n} images to {out_dir} in {manifest['timings']['total_s']:.1f} s", progress)
     return out_dir
 

@@ -65,7 +65,7 @@ class SceneError(HhcalError):
 
 # key -> (default, kind); kind is a checker name, see _check
 _SCHEMA = {
-    "": {"seed": (1, "int"), "name": ("", "str"), "lens": (None, "str")},
+    "": {"seed": (1, "seed"), "name": ("", "str"), "lens": (None, "str")},
     "board": {"squares": ([10, 7], "int2"), "square_mm": (100.0, "pos"), "white": (0.9, "unit"),
               "black": (0.1, "unit")},
     "poses": {"mode": ("uniform", "str"), "count": (None, "int"), "zenith_deg": ([0.0, 135.0], "range"),
@@ -92,6 +92,10 @@ def _check(key: str, v, kind: str):
     if kind == "int":
         if isinstance(v, bool) or not isinstance(v, int):
             fail("must be an integer")
+        return int(v)
+    if kind == "seed":                       # numpy's SeedSequence takes integers >= 0 only
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2 ** 63:
+            fail("must be an integer in [0, 2**63)")
         return int(v)
     if kind == "depth":
         if v in (8, 16, "float"):
@@ -260,7 +264,26 @@ class Scene:
             lens = self.lens
         m = lm.resolve(lens) if isinstance(lens, (str, Path)) else lens
         s = self.render["image_scale"]
-        return m if s == 1.0 else lm.scale(m, s)
+        if s == 1.0:
+            return m
+        try:
+            return lm.scale(m, s)
+        except HhcalError as exc:
+            raise SceneError(f"{self.source}: render.image_scale = {s:g}: {exc}") from None
+
+    MIN_IMAGE_PX = 32      # below this a board's squares are a few pixels: nothing a detector can use
+
+    def validate_render(self, lens) -> None:
+        """Checks of the lens as rendered: an image big enough to hold a board, a centre on the sensor."""
+        w, h = (int(x) for x in lens.image_size)
+        if min(w, h) < self.MIN_IMAGE_PX:
+            raise SceneError(f"{self.source}: render.image_scale = {self.render['image_scale']:g} gives a {w}x{h} px "
+                             f"image; at least {self.MIN_IMAGE_PX} px a side is needed")
+        c = getattr(lens, "center", None)
+        if c is not None:
+            cx, cy = (float(x) for x in np.ravel(c)[:2])
+            if not (0 <= cx <= w and 0 <= cy <= h):
+                raise SceneError(f"{self.source}: the lens centre ({cx:g}, {cy:g}) lies outside its {w}x{h} px image")
 
     def validate(self, lens) -> None:
         """Checks that need the lens: the zenith range and whether the board fits the field."""
