@@ -79,12 +79,12 @@ class StudyConfig:
     seed: int | None = None                        # overrides the scene's seed
 
     def validate(self):
-        self._check_types()
         if self.corners not in CORNER_SOURCES:
             raise ConfigError(f"corners = {self.corners!r}: expected one of {', '.join(CORNER_SOURCES)}")
-        bad = [m for m in self.models if m not in ("ocam", "ame", "kb", "pinhole")]
+        known = calibration_models()
+        bad = [m for m in self.models if m not in known]
         if bad or not self.models:
-            raise ConfigError(f"models = {list(self.models)}: each must be ocam, ame, kb or pinhole")
+            raise ConfigError(f"models = {list(self.models)}: each must be one of {', '.join(known)}")
         if not (isinstance(self.central_order, int) and 2 <= self.central_order <= 10):
             raise ConfigError(f"central_order = {self.central_order!r}: an integer in 2..10")
         if self.noise_px < 0 or not np.isfinite(self.noise_px):
@@ -99,28 +99,6 @@ class StudyConfig:
         if not np.isfinite(self.shift_scale) or self.shift_scale < 0:
             raise ConfigError(f"shift_scale = {self.shift_scale!r}: must be >= 0")
         return self
-
-    def _check_types(self):
-        """Each key's type first, so that a string where a number belongs is one line (issue 20)."""
-        def need(ok, key, what):
-            if not ok:
-                raise ConfigError(f"{key} = {getattr(self, key)!r}: must be {what}")
-        num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
-        integer = lambda v: isinstance(v, int) and not isinstance(v, bool)      # noqa: E731
-        for key in ("noise_px", "shift_scale", "outlier_sigma"):
-            need(num(getattr(self, key)), key, "a number")
-        need(integer(self.held_out_every), "held_out_every", "an integer")
-        need(integer(self.central_order), "central_order", "an integer")
-        need(self.seed is None or (integer(self.seed) and self.seed >= 0), "seed", "an integer >= 0")
-        need(isinstance(self.compare_seeded, bool), "compare_seeded", "true or false")
-        need(self.lens is None or isinstance(self.lens, str), "lens", "a lens file or built-in name")
-        need(isinstance(self.models, (list, tuple)) and all(isinstance(m, str) for m in self.models), "models",
-             "a list of model names")
-        for key in ("scene_overrides", "calib", "report"):
-            need(isinstance(getattr(self, key), dict), key, "a table")
-        for model, opts in self.calib.items():
-            if not isinstance(opts, dict):
-                raise ConfigError(f"calib.{model} = {opts!r}: must be a table of calibrate options")
 
 
 def load_config(path) -> StudyConfig:
@@ -144,19 +122,26 @@ def load_config(path) -> StudyConfig:
     return StudyConfig(**d).validate()
 
 
+def calibration_models() -> tuple:
+    """The model names calib.calibrate fits (a study's `models`)."""
+    import calib
+
+    return tuple(calib.MODELS)
+
+
 # --- the truth lens and the scene of a study ------------------------------------------------
 def truth_lens(cfg: StudyConfig, scene=None):
     """The study's truth lens (unscaled): the config's, else the scene's, else pancam_like."""
     spec = cfg.lens or (scene.lens if scene is not None and scene.lens else "pancam_like")
     m = lm.resolve(spec)
     if cfg.shift_scale != 1.0:
-        if m.model_name != "ame":
-            raise ConfigError(f"shift_scale = {cfg.shift_scale}: needs an ame truth lens, {spec!r} is {m.model_name}")
-        d = lm.to_dict(m)
-        d["ame"]["b2"] *= cfg.shift_scale
-        d["ame"]["c2"] *= cfg.shift_scale
-        d["name"] = f"{m.name} shift x{cfg.shift_scale:g}"
-        m = lm.from_dict(d)
+        if not m.has_pupil:
+            raise ConfigError(f"shift_scale = {cfg.shift_scale}: needs a truth lens with pupil terms (ame), "
+                              f"{spec!r} is {m.model_name}")
+        p = m.params.copy()
+        p[m.param_groups()["pupil"]] *= cfg.shift_scale
+        m = m.with_params(p, check=True)
+        m.name = f"{m.name} shift x{cfg.shift_scale:g}"
     return m
 
 
@@ -279,13 +264,16 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     write_table(fit_corners, out / "corners_fit.csv")
     train, held = split_held_out(fit_corners, cfg.held_out_every)
 
-    order = {m: (cfg.central_order if m in ("ocam", "ame") else None) for m in cfg.models}
+    from calib.pipelines import DEFAULT_ORDER     # the models that take a polynomial order
+
+    order = {m: (cfg.central_order if m in DEFAULT_ORDER else None) for m in cfg.models}
 
     def fit(model, corners):
         return calib.calibrate(corners, model, lens.image_size, order=order[model], **cfg.calib.get(model, {}))
 
-    # outliers judged by the most flexible model, so every model is fitted to the same corners
-    judge = "ame" if "ame" in cfg.models else cfg.models[0]
+    # outliers judged by the most flexible model (the non-central family, else the first), so every
+    # model is fitted to the same corners
+    judge = next((m for m in cfg.models if not lm.model_class(m).central), cfg.models[0])
     t1 = time.perf_counter()
     _progress(f"calibrate {judge} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
     first, train, rejected = fit_rejecting_outliers(lambda c: fit(judge, c), train, cfg.outlier_sigma)

@@ -189,20 +189,22 @@ def pupil_curves(pupil, path, title="pupil shift") -> list[Path]:
     return save(fig, path)
 
 
-def rho_s_curve(curve: dict, path, chosen=None) -> list[Path]:
-    """The calibrator's rho_s search: RMS per coordinate against rho_s, with and without the pupil."""
+def config_search(curve: dict, name: str, path, chosen=None) -> list[Path]:
+    """The calibrator's search of a configuration value `name` (model.config()): RMS per coordinate
+    against it, with and without the pupil terms (curve[name], curve["rms_coord"], curve[name + "_nested"],
+    curve["rms_coord_nested"])."""
     fig, ax = plt.subplots(figsize=(7, 4))
-    for xs, ys, label, c in ((curve.get("rho_s"), curve.get("rms_coord"), "AME", "tab:blue"),
-                             (curve.get("rho_s_nested"), curve.get("rms_coord_nested"), "AME without pupil", "tab:gray")):
+    for xs, ys, label, c in ((curve.get(name), curve.get("rms_coord"), "AME", "tab:blue"),
+                             (curve.get(f"{name}_nested"), curve.get("rms_coord_nested"), "AME without pupil", "tab:gray")):
         if xs is not None and ys is not None and len(xs) == len(ys):
             order = np.argsort(xs)
             ax.plot(np.asarray(xs)[order], np.asarray(ys)[order], "o-", ms=3, color=c, label=label)
     if chosen is not None:
-        ax.axvline(chosen, color="tab:blue", ls=":", lw=1, label=f"chosen rho_s = {chosen:.1f} px")
-    ax.set_xlabel("rho_s [px]")
+        ax.axvline(chosen, color="tab:blue", ls=":", lw=1, label=f"chosen {name} = {chosen:.1f} px")
+    ax.set_xlabel(f"{name} [px]")
     ax.set_ylabel("RMS per coordinate [px]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title("rho_s search")
+    ax.set_title(f"{name} search")
     fig.tight_layout()
     return save(fig, path)

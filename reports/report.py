@@ -20,131 +20,58 @@ the mean residual norm mean(|d|) (OCamCalib's average reprojection error), "SD x
 "SD y" are the sample standard deviations of the x (u, column) and y (v, row) residual
 components. Both RMS conventions of SPEC 7 are given beside them, named.
 
-Pupil observability (issue 8). The verdict uses the nested-model test of the calibrator
-(AME against AME without the pupil shift) when the result carries one, else a Wald test on
-c2 (p = erfc(|c2 / std(c2)| / sqrt 2)), and these thresholds (PupilThresholds):
-- "measured": the no-pupil model is rejected (p < alpha = 0.01) and std(c2) / |c2| <= 0.25;
-- "poorly_constrained": rejected, but std(c2) / |c2| > 0.25;
-- "central": not rejected, and the 3-sigma bound on the radial pupil shift at the edge of the
-  field, 3 std(c2) t_edge^2, is <= 1 mm: the data would have shown a shift that large;
-- "not_constrained": not rejected, and that bound is above 1 mm: the data cannot tell.
+Pupil observability (issue 8): the one verdict of calib.pupil (its figures, test and
+thresholds), computed from the result lens and its [fit], scored against the truth's terms.
 """
 from __future__ import annotations
 
 import math
 import platform
-from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from . import plots
-from .compare import (DEFAULT_BIN_DEG, DEFAULT_GRID, CompareError, compare, fit_std, load_result, pupil_curves,
-                      radial_curves, resolve_truth, write_csv, write_json, write_tables)
+from calib.pupil import PupilThresholds, pupil_figures, pupil_test, verdict_record
 from common.atomic import atomic_write_text
+from common.jsonfile import write_json
+
+from . import CompareError, plots
+from .compare import compare, load_result, resolve_truth
+from .stats import DEFAULT_BIN_DEG, DEFAULT_GRID, fit_std, pupil_curves, radial_curves, split_zenith
+from .write import write_csv, write_tables
 
 REPORT_FILES = ("summary.json", "report.md", "table1.csv", "table1.md")
 
 
 # --- pupil observability -------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class PupilThresholds:
-    alpha: float = 0.01          # significance level of the "no pupil" test
-    max_rel_std: float = 0.25    # std(c2) / |c2| above which a detected shift is poorly constrained
-    min_shift_mm: float = 1.0    # 3-sigma edge bound below which "no shift" is a positive finding
-
-
-def _first(d: dict, *keys):
-    for k in keys:
-        if k in d and d[k] is not None:
-            return d[k]
-    return None
-
-
-def nested_test(lens) -> dict | None:
-    """The calibrator's nested-model test (AME vs AME without pupil) from lens.fit, if present."""
-    fit = getattr(lens, "fit", None) or {}
-    for key in ("nested", "nested_test", "pupil"):
-        sub = fit.get(key)
-        if isinstance(sub, dict) and _first(sub, "p_value", "pvalue") is not None:
-            has_f = "f_stat" in sub
-            return {"test": _first(sub, "test", "name") or ("nested F-test" if has_f else key),
-                    "statistic": _first(sub, "statistic", "f_stat", "lr_stat", "chi2"),
-                    "p_value": float(_first(sub, "p_value", "pvalue")),
-                    "rms_no_pupil": _first(sub, "rms_no_pupil", "rms_coord_nested", "rms_without_pupil"),
-                    "source": "calibrator" + (f" ({sub['model']})" if "model" in sub else "")}
-    return None
-
-
-def pupil_verdict(c2: float, std_c2: float, p_value: float, std_edge_mm: float,
-                  th: PupilThresholds = PupilThresholds()) -> str:
-    """One of measured / poorly_constrained / central / not_constrained (see the module doc)."""
-    rel = std_c2 / abs(c2) if c2 != 0 else math.inf
-    if not np.isfinite(std_c2):
-        return "not_constrained"
-    if p_value < th.alpha:
-        return "measured" if rel <= th.max_rel_std else "poorly_constrained"
-    return "central" if 3.0 * std_edge_mm <= th.min_shift_mm else "not_constrained"
-
-
 def pupil_observability(lens, truth=None, th: PupilThresholds = PupilThresholds()) -> dict | None:
-    """Pupil figures of an AME result, the test used, the verdict and its sentence."""
-    if getattr(lens, "rho_s", None) is None:
+    """The pupil verdict record of a result with pupil terms (calib.pupil), scored against the truth."""
+    if not lens.has_pupil:
         return None
-    std = fit_std(lens)
-    s_c2, s_b2 = float(std.get("c2", np.nan)), float(std.get("b2", np.nan))
     fit = getattr(lens, "fit", None) or {}
-    figures = fit.get("pupil") if isinstance(fit.get("pupil"), dict) else {}
+    record = fit.get("pupil") if isinstance(fit.get("pupil"), dict) else {}
     # "the edge": the calibrator's (the outermost observed radius) when it gives one, else the image circle
-    edge = float(figures.get("edge_rho_px", lens.rho_max))
-    t2 = max(edge - lens.rho_s, 0.0) ** 2
-    test = nested_test(lens)
-    if test is None:
-        z = abs(lens.c2) / s_c2 if s_c2 > 0 else 0.0
-        test = {"test": "wald_c2", "statistic": z, "p_value": math.erfc(z / math.sqrt(2)), "rms_no_pupil": None,
-                "source": "compare (Wald test on c2: no nested-model test in the result)"}
-    out = {"c2": lens.c2, "std_c2": s_c2, "b2": lens.b2, "std_b2": s_b2,
-           "rel_std_c2": s_c2 / abs(lens.c2) if lens.c2 != 0 else math.inf,
-           "rho_s_px": lens.rho_s, "edge_rho_px": edge,
-           "r_o_edge_mm": lens.c2 * t2, "std_r_o_edge_mm": s_c2 * t2,
-           "z_o_edge_mm": lens.b2 * t2, "std_z_o_edge_mm": s_b2 * t2,
-           **{f"test_{k}": v for k, v in test.items()}, "thresholds": asdict(th)}
-    corr = {k: v for k, v in figures.items() if k.startswith("corr")}
+    figures = pupil_figures(lens, fit_std(lens), record.get("edge_rho_px"))
+    out = verdict_record(figures, pupil_test(fit, figures), th)
+    tail = {k: out.pop(k) for k in ("verdict", "verdict_text")}
+    corr = {k: v for k, v in record.items() if k.startswith("corr")}
     if corr:
         out["correlations"] = corr
     if isinstance(fit.get("verdict"), str):
         out["calibrator_verdict"] = fit["verdict"]
     if truth is not None and hasattr(truth, "meridian"):
-        r_edge = float(truth.meridian(np.array([min(edge, truth.rho_max)]))[0][0])
-        out["truth_r_o_edge_mm"] = r_edge
-        if getattr(truth, "c2", None) is not None:
-            out["truth_c2"], out["truth_b2"] = truth.c2, truth.b2
-            out["z_c2"] = (lens.c2 - truth.c2) / s_c2 if s_c2 > 0 else math.nan
-            out["z_b2"] = (lens.b2 - truth.b2) / s_b2 if s_b2 > 0 else math.nan
-    out["verdict"] = pupil_verdict(lens.c2, s_c2, test["p_value"], out["std_r_o_edge_mm"], th)
-    out["verdict_text"] = verdict_text(out)
-    return out
-
-
-def verdict_text(p: dict) -> str:
-    c2 = f"c2 = {p['c2']:.4g} +- {p['std_c2']:.2g} mm/px^2"
-    edge = f"r_o at the edge = {p['r_o_edge_mm']:.3g} +- {p['std_r_o_edge_mm']:.2g} mm"
-    test = f"{p['test_test']} p = {p['test_p_value']:.3g}"
-    th = p["thresholds"]
-    v = p["verdict"]
-    if v == "measured":
-        return f"pupil shift measured: {c2} ({edge}; no-pupil model rejected, {test})"
-    if v == "poorly_constrained":
-        return (f"pupil shift detected but poorly constrained: {c2} ({100 * p['rel_std_c2']:.0f}% relative std; "
-                f"{test}): use boards at more distances")
-    if v == "central":
-        return (f"no pupil shift detected ({test}); the data bound it: |r_o| at the edge < "
-                f"{3 * p['std_r_o_edge_mm']:.2g} mm (3 sigma), consistent with a central lens")
-    return (f"pupil shift not constrained by this data set: use boards at more distances ({c2}, {test}; "
-            f"3-sigma edge bound {3 * p['std_r_o_edge_mm']:.2g} mm > {th['min_shift_mm']:g} mm)")
+        edge = figures["edge_rho_px"]
+        out["truth_r_o_edge_mm"] = float(truth.meridian(np.array([min(edge, truth.rho_max)]))[0][0])
+        if truth.has_pupil:
+            tp = pupil_figures(truth, {}, edge)
+            out["truth_c2"], out["truth_b2"] = tp["c2"], tp["b2"]
+            s_c2, s_b2 = figures["std_c2"], figures["std_b2"]
+            out["z_c2"] = (figures["c2"] - tp["c2"]) / s_c2 if s_c2 > 0 else math.nan
+            out["z_b2"] = (figures["b2"] - tp["b2"]) / s_b2 if s_b2 > 0 else math.nan
+    return out | tail
 
 
 # --- inputs ------------------------------------------------------------------------------------
@@ -168,14 +95,6 @@ def _held_out_for(held_out, label):
 
         return read_corners(held_out)
     return held_out
-
-
-def _common_split(lenses, truth) -> float | None:
-    """One NF/HF boundary for every model: the first AME result's rho_s, else the truth's."""
-    for m in list(lenses) + [truth]:
-        if getattr(m, "rho_s", None) is not None:
-            return float(m.zenith(m.rho_s))
-    return None
 
 
 def default_versions() -> dict:
@@ -248,9 +167,9 @@ def table1_markdown(t1: pd.DataFrame, labels) -> str:
 # --- summary and interpretation --------------------------------------------------------------------
 
 def _role_labels(comparisons: dict):
-    central = next((k for k, c in comparisons.items() if c.lens.model_name != "ame" and getattr(c.lens, "central", True)),
-                   None)
-    ame = next((k for k, c in comparisons.items() if c.lens.model_name == "ame"), None)
+    """The central result and the one with pupil terms (AME) that the summary sets against each other."""
+    central = next((k for k, c in comparisons.items() if not c.lens.has_pupil and c.lens.central), None)
+    ame = next((k for k, c in comparisons.items() if c.lens.has_pupil), None)
     return central, ame
 
 
@@ -268,7 +187,7 @@ def build_summary(comparisons: dict, truth, split_deg, pupil, timings, versions)
     central, ame = _role_labels(comparisons)
     stat = lambda lb, k: comparisons[lb].stats.get(k, math.nan) if lb and comparisons[lb].stats else math.nan  # noqa: E731
     s = {"truth": {"name": truth.name, "model": truth.model_name, "image_size": list(truth.image_size),
-                   "central": bool(getattr(truth, "central", True))},
+                   "central": bool(truth.central)},
          "models": {k: c.lens.model_name for k, c in comparisons.items()},
          "central_label": central, "ame_label": ame,
          "rms_convention": "rms_central / rms_ame: per coordinate, sqrt(mean(du^2 + dv^2) / 2) px; "
@@ -289,12 +208,14 @@ def build_summary(comparisons: dict, truth, split_deg, pupil, timings, versions)
     s["pupil"] = pupil
     s["timings"] = dict(timings or {})
     s["versions"] = dict(versions) if versions else default_versions()
-    s["interpretation"] = interpret(s)
+    s["interpretation"] = interpret(s, {k: list(c.lens.config()) for k, c in comparisons.items()})
     return s
 
 
-def interpret(s: dict) -> list[str]:
-    """Short sentences generated from the summary numbers."""
+def interpret(s: dict, config_names: dict | None = None) -> list[str]:
+    """Short sentences generated from the summary numbers (config_names: {label: the model's
+    configuration values, model.config()}, whose recovered value is judged apart)."""
+    config_names = config_names or {}
     out = []
     central, ame = s["central_label"], s["ame_label"]
     if central and ame and np.isfinite(s["improvement_percent"]):
@@ -334,11 +255,12 @@ def interpret(s: dict) -> list[str]:
             within = sum(abs(z) <= 3 for z in zs.values())
             out.append(f"{k}: {within} of {len(zs)} parameters with a reported std lie within 3 std of truth "
                        f"(largest |z| = {abs(zs[worst]):.2f}, {worst}).")
-            rs = params.get("rho_s")
-            if rs and rs.get("z") is not None and np.isfinite(rs["z"]) and abs(rs["z"]) > 3:
-                out.append(f"{k}: rho_s came back at {rs['recovered']:.1f} px (truth {rs['truth']:.1f}); b2, c2, h3 and h4 "
-                           f"are defined relative to each lens's own rho_s, so compare the curves (radial_curves.png, "
-                           f"pupil.png), not those coefficients.")
+            for name in config_names.get(k, ()):
+                c = params.get(name)
+                if c and c.get("z") is not None and np.isfinite(c["z"]) and abs(c["z"]) > 3:
+                    out.append(f"{k}: {name} came back at {c['recovered']:.4g} (truth {c['truth']:.4g}); coefficients "
+                               f"defined relative to each lens's own {name} are not comparable, so compare the curves "
+                               f"(radial_curves.png, pupil.png), not those coefficients.")
     if s["pupil"]:
         out.append(f"Pupil: {s['pupil']['verdict_text']}.")
     return out
@@ -413,12 +335,13 @@ def _pupil_section(p: dict | None, has_fig: bool) -> list[str]:
         worst = max(cc, key=lambda k: abs(cc[k])) if cc else None
         lines.append(f"Correlation b2-c2: {p['correlations']['corr_b2_c2']:.3f}"
                      + (f"; strongest correlation of c2 with the polynomial: {worst} ({cc[worst]:.3f})." if worst else "."))
-    if p.get("calibrator_verdict"):
+    if p.get("calibrator_verdict") and p["calibrator_verdict"] != p["verdict_text"]:   # other thresholds
         lines.append(f"The calibrator's own verdict: {p['calibrator_verdict']}.")
     if has_fig:
         lines += ["", "![pupil shift](pupil.png)"]
-    if p.get("rho_s_curve_png"):
-        lines += ["", f"![rho_s search]({p['rho_s_curve_png']})"]
+    for key, png in p.items():            # the calibrator's search of each configuration value
+        if key.endswith("_curve_png"):
+            lines += ["", f"![{key[:-len('_curve_png')]} search]({png})"]
     return lines
 
 
@@ -461,7 +384,7 @@ def write_report(out_dir, *, truth, results: dict, held_out=None, timings=None, 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     loaded = {k: _as_result(r) for k, r in results.items()}
-    split = split_zenith_deg if split_zenith_deg is not None else _common_split([v[0] for v in loaded.values()], truth)
+    split = split_zenith_deg if split_zenith_deg is not None else split_zenith(*[v[0] for v in loaded.values()], truth)
     comparisons = {}
     for k, (lens, _, residuals) in loaded.items():
         if progress:
@@ -474,10 +397,12 @@ def write_report(out_dir, *, truth, results: dict, held_out=None, timings=None, 
     pc = pupil_curves(comparisons[ame].lens, truth) if ame else None
     if pc is not None:
         plots.pupil_curves({ame: pc}, out / "pupil.png", title="Pupil shift: recovered (band) against truth")
-        curve = (comparisons[ame].lens.fit or {}).get("rho_s_curve")
-        if isinstance(curve, dict) and curve.get("rho_s"):
-            plots.rho_s_curve(curve, out / "rho_s_curve.png", comparisons[ame].lens.rho_s)
-            pupil["rho_s_curve_png"] = "rho_s_curve.png"
+        lens = comparisons[ame].lens
+        for name, value in lens.config().items():     # the calibrator's search of each configuration value
+            curve = (lens.fit or {}).get(f"{name}_curve")
+            if isinstance(curve, dict) and curve.get(name):
+                plots.config_search(curve, name, out / f"{name}_curve.png", value)
+                pupil[f"{name}_curve_png"] = f"{name}_curve.png"
     figs = _figures(comparisons, out, split)
     t1 = table1(comparisons, ame)
     write_csv(t1, out / "table1.csv")

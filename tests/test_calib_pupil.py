@@ -37,7 +37,7 @@ def test_near_far_rejects_no_pupil_and_recovers_c2(near_far_fit):
     f = res.fit
     print("\n" + f["verdict"])
     assert f["nested"]["p_value"] < 0.01 and f["nested"]["reject"]
-    c2, s = f["pupil"]["c2"], f["pupil"]["c2_std"]
+    c2, s = f["pupil"]["c2"], f["pupil"]["std_c2"]
     assert abs(c2 - gauge_fixed(truth).c2) < 3 * s
     assert f["verdict"].startswith("pupil shift measured")
     assert set(f["pupil"]["corr_c2"]) == {"a0", "a2", "a3", "a4", "h3", "h4"}
@@ -50,7 +50,7 @@ def test_narrow_distance_range_leaves_pupil_poorly_constrained(near_far_fit):
     _, corners = synthetic_set(truth, 40, 21, noise_px=NOISE, **NARROW)
     res = calib.calibrate(corners, "ame", truth.image_size)
     print("\n" + res.fit["verdict"])
-    assert res.fit["pupil"]["c2_std"] > 3 * res_nf.fit["pupil"]["c2_std"]
+    assert res.fit["pupil"]["std_c2"] > 3 * res_nf.fit["pupil"]["std_c2"]
     assert res.fit["verdict"].startswith("pupil shift not constrained")
 
 
@@ -86,8 +86,8 @@ def test_central_truth_false_alarms_controlled():
         verdicts.append(res.fit["verdict"])
     print(f"\ncentral truth: no-pupil rejected at 1% in {sum(flags)} of 20 trials; e.g. {verdicts[0]}")
     assert sum(flags) <= 1
-    # the verdict follows the test: "measured" exactly when the no-pupil model is rejected
-    assert [v.startswith("pupil shift measured") for v in verdicts] == flags
+    # the verdict follows the test: a shift "measured" or "detected" exactly when the no-pupil model is rejected
+    assert [v.startswith(("pupil shift measured", "pupil shift detected")) for v in verdicts] == flags
 
 
 def test_ame_variants_hold_their_terms_at_zero():

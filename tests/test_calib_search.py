@@ -92,7 +92,7 @@ def test_nested_fit_failing_is_recorded_not_crashed(monkeypatch, small_corners):
     res = calib.calibrate(corners, "ame", truth.image_size, rho_s=truth.rho_s)
     t = res.fit["nested"]
     assert t["available"] is False and "starting point" in t["reason"] and "p_value" not in t
-    assert res.nested is None and "p =" not in res.fit["verdict"]
+    assert res.nested is None and "nested F-test" not in res.fit["verdict"]
     assert np.all(np.isfinite(res.cov))
 
 

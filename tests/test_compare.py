@@ -7,7 +7,9 @@ import pytest
 import lens_models as lm
 import lens_models.examples  # noqa: F401  (lm.examples)
 from common.rotations import kabsch, rodrigues_to_matrix
-from reports import compare as C
+from reports import CompareError
+from reports import align as A
+from reports import stats as S
 
 GRID = 64
 
@@ -49,7 +51,7 @@ def strong():
 @pytest.mark.parametrize("name", ["pancam_strong@0.25", "ocam"])
 def test_lens_against_itself_is_exact(name):
     m = lm.examples.example_lens("ocam") if name == "ocam" else lm.resolve(name)
-    r = C.ray_error(m, m, grid=GRID)
+    r = S.ray_error(m, m, grid=GRID)
     s = r.summary()
     assert r.alignment.mode == ("rotation" if name == "ocam" else "rigid")
     assert s["n_pixels"] > 1000
@@ -63,21 +65,21 @@ def test_lens_against_itself_is_exact(name):
 def test_alignment_recovers_a_moved_frame(strong, align, t):
     R = rodrigues_to_matrix([0.01, -0.02, 0.005])
     moved = MovedLens(strong, R, t)
-    r = C.ray_error(moved, strong, grid=GRID, align=align)
+    r = S.ray_error(moved, strong, grid=GRID, align=align)
     assert np.abs(r.alignment.R - R).max() < 1e-10
     assert np.abs(r.alignment.t - t).max() < 1e-8
     assert abs(r.alignment.angle_deg - np.degrees(np.linalg.norm([0.01, -0.02, 0.005]))) < 1e-9
     s = r.summary()
     assert s["angle_max_deg"] < 1e-9 and s["reproj_1m_max_px"] < 1e-7 and s["ray_dist_max_mm"] < 1e-8
     # without alignment the same pair is visibly wrong
-    assert C.ray_error(moved, strong, grid=GRID, align="none").summary()["angle_p50_deg"] > 0.5
+    assert S.ray_error(moved, strong, grid=GRID, align="none").summary()["angle_p50_deg"] > 0.5
 
 
 def test_rigid_alignment_absorbs_the_z_a_gauge(strong):
     p = strong.params.copy()
     p[5 + strong.poly.size] = 2.0          # z_a = 2 mm: not observable, must align away
     shifted = strong.with_params(p)
-    r = C.ray_error(shifted, strong, grid=GRID)
+    r = S.ray_error(shifted, strong, grid=GRID)
     assert np.allclose(r.alignment.t, [0, 0, -2.0], atol=1e-9)
     assert r.summary()["reproj_1m_max_px"] < 1e-7
 
@@ -88,18 +90,18 @@ def test_rigid_alignment_is_a_least_squares_minimum(strong):
     p[7] *= 1.01
     p[0] += 0.3
     result = strong.with_params(p)
-    _, _, q = C.pixel_grid(strong, result, 40)
+    _, _, q = S.pixel_grid(strong, result, 40)
     q = q.reshape(-1, 2)
     rt, rr = strong.unproject(q), result.unproject(q)
     ok = rt.valid & rr.valid
     rt = lm.Rays(rt.origin[ok], rt.direction[ok], ok[ok])
     rr = lm.Rays(rr.origin[ok], rr.direction[ok], ok[ok])
-    al = C.align_rigid(rt, rr)
+    al = A.align_rigid(rt, rr)
 
     def cost(R, t):
         tot = 0.0
-        for s in C.DISTANCES_MM:
-            e, _ = C._line_residual(rt.origin + s * rt.direction, rr.origin @ R.T + t, rr.direction @ R.T,
+        for s in A.DISTANCES_MM:
+            e, _ = A._line_residual(rt.origin + s * rt.direction, rr.origin @ R.T + t, rr.direction @ R.T,
                                     np.full(ok.sum(), s))
             tot += np.sum(e * e)
         return tot
@@ -118,7 +120,7 @@ def test_rigid_alignment_is_a_least_squares_minimum(strong):
 def test_focal_change_gives_the_closed_form_error():
     F, F2 = 150.0, 151.5
     truth, result = pinhole_ocam(F), pinhole_ocam(F2)
-    r = C.ray_error(result, truth, grid=GRID)
+    r = S.ray_error(result, truth, grid=GRID)
     px = r.pixels
     assert r.alignment.angle_deg < 1e-9          # a radially symmetric error: no rotation helps
     rho = np.hypot(px.u - truth.center[0], px.v - truth.center[1])
@@ -133,13 +135,13 @@ def test_centre_shift_without_alignment_and_with_it():
     F, d = 150.0, 0.8
     truth = pinhole_ocam(F)
     result = pinhole_ocam(F, center=(truth.center[0] + d, truth.center[1]))
-    raw = C.ray_error(result, truth, grid=GRID, align="none").pixels
+    raw = S.ray_error(result, truth, grid=GRID, align="none").pixels
     x, y = raw.u - truth.center[0], raw.v - truth.center[1]
     a, b = np.stack([x, y, np.full_like(x, F)], -1), np.stack([x - d, y, np.full_like(x, F)], -1)
     cosang = np.sum(a * b, -1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
     expected = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
     assert np.max(np.abs(raw.angle_deg - expected)) < 1e-6
-    aligned = C.ray_error(result, truth, grid=GRID)
+    aligned = S.ray_error(result, truth, grid=GRID)
     # a centre shift is nearly a rotation about the v axis: d / F on the axis, less off it (a rotation
     # by theta moves a pixel at zenith Z by F theta / cos^2 Z), so the best fit lies in (0.5, 1) d / F
     R = aligned.alignment.R
@@ -149,13 +151,13 @@ def test_centre_shift_without_alignment_and_with_it():
     rms = lambda a: np.sqrt(np.mean(np.radians(a) ** 2))  # noqa: E731
     rt, rr = truth.unproject(raw[["u", "v"]].to_numpy()), result.unproject(raw[["u", "v"]].to_numpy())
     guess = rodrigues_to_matrix([0.0, d / F, 0.0])
-    assert rms(aligned.pixels.angle_deg) < rms(C.angle_deg(rr.direction @ guess.T, rt.direction))
+    assert rms(aligned.pixels.angle_deg) < rms(S.angle_deg(rr.direction @ guess.T, rt.direction))
     assert rms(aligned.pixels.angle_deg) < 0.5 * rms(raw.angle_deg)
 
 
 def test_central_lens_against_non_central_truth_measures_the_pupil_offset(strong):
     cen = central_copy(strong)
-    r = C.ray_error(cen, strong, grid=GRID, align="none")
+    r = S.ray_error(cen, strong, grid=GRID, align="none")
     px = r.pixels
     assert np.max(px.angle_deg) < 1e-9                 # same directions, only the origins differ
     x, y = strong.to_ideal(px.u.to_numpy(), px.v.to_numpy())
@@ -180,7 +182,7 @@ def test_central_lens_against_non_central_truth_measures_the_pupil_offset(strong
 
 
 def test_zenith_bins_cover_the_field(strong):
-    r = C.ray_error(strong, strong, grid=GRID)
+    r = S.ray_error(strong, strong, grid=GRID)
     b = r.bins
     assert b.n.sum() == len(r.pixels)
     assert b.zenith_lo.iloc[0] == 0 and b.zenith_hi.iloc[-1] >= r.pixels.zenith_deg.max()
@@ -189,7 +191,7 @@ def test_zenith_bins_cover_the_field(strong):
 
 
 def test_residual_stats_hand_example():
-    s = C.residual_stats([1.0, -1.0, 3.0], [0.0, 2.0, 2.0])
+    s = S.residual_stats([1.0, -1.0, 3.0], [0.0, 2.0, 2.0])
     assert s["n"] == 3
     assert s["rms_point"] == pytest.approx(np.sqrt(19 / 3), rel=1e-14)
     assert s["rms_coord"] == pytest.approx(np.sqrt(19 / 6), rel=1e-14)
@@ -202,18 +204,18 @@ def test_residuals_binned_by_true_zenith_and_split_into_regions(strong, rng):
     q = lm.examples.pixels_in_view(strong, 400, rng)
     df = pd.DataFrame({"pose": 0, "corner": np.arange(400), "X": 0.0, "Y": 0.0, "Z": 0.0, "u": q[:, 0], "v": q[:, 1],
                        "du": rng.normal(0, 0.1, 400), "dv": rng.normal(0, 0.2, 400), "zenith_deg": 0.0})
-    r = C.with_true_zenith(df, strong)
+    r = S.with_true_zenith(df, strong)
     assert np.allclose(r.zenith_true, strong.zenith_deg_of_pixel(q))
-    bins = C.residuals_vs_zenith(r, 10.0)
+    bins = S.residuals_vs_zenith(r, 10.0)
     assert bins.n.sum() == 400
-    split = C.split_zenith(strong)
+    split = S.split_zenith(strong)
     assert split == pytest.approx(strong.zenith(strong.rho_s))
-    reg = C.region_stats(r, split).set_index("region")
+    reg = S.region_stats(r, split).set_index("region")
     assert reg.loc["NF", "n"] == np.sum(r.zenith_true < split)
     assert reg.loc["NF", "n"] + reg.loc["HF", "n"] == 400
-    assert reg.loc["all", "rms_coord"] == pytest.approx(C.residual_stats(df.du, df.dv)["rms_coord"])
-    with pytest.raises(C.CompareError, match="lacks column"):
-        C.with_true_zenith(df.drop(columns=["du"]), strong)
+    assert reg.loc["all", "rms_coord"] == pytest.approx(S.residual_stats(df.du, df.dv)["rms_coord"])
+    with pytest.raises(CompareError, match="lacks column"):
+        S.with_true_zenith(df.drop(columns=["du"]), strong)
 
 
 def test_param_errors_hand_example():
@@ -222,36 +224,36 @@ def test_param_errors_hand_example():
     delta[0], delta[5] = 0.3, -0.05
     result = truth.with_params(truth.params + delta)
     result.fit = {"std": {"cx": 0.1, "a0": 0.5}}
-    t = C.param_errors(result, truth).set_index("param")
+    t = S.param_errors(result, truth).set_index("param")
     assert t.loc["cx", "error"] == pytest.approx(0.3) and t.loc["cx", "z"] == pytest.approx(3.0)
     assert t.loc["a0", "error"] == pytest.approx(-0.05) and t.loc["a0", "z"] == pytest.approx(-0.1)
     assert np.isnan(t.loc["cy", "std"]) and np.isnan(t.loc["cy", "z"])
     assert t.loc["cy", "error"] == 0
-    assert C.param_errors(result, lm.resolve("pancam_like@0.25")) is None      # different families
+    assert S.param_errors(result, lm.resolve("pancam_like@0.25")) is None      # different families
 
 
 def test_radial_and_pupil_curves(strong):
     res = central_copy(strong)
     res.fit = {"std": {"c2": 1e-4, "b2": 2e-4}}
-    cur = C.radial_curves({"truth": strong, "fit": pinhole_ocam(150.0)})
+    cur = S.radial_curves({"truth": strong, "fit": pinhole_ocam(150.0)})
     inside = cur.rho_px <= strong.rho_max
     assert np.allclose(cur.truth_zenith_deg[inside], strong.zenith(cur.rho_px[inside]))
     assert cur.truth_zenith_deg[~inside].isna().all() and (~inside).any()       # beyond its image circle
     assert not cur.fit_zenith_deg.isna().any()
-    pc = C.pupil_curves(res, strong, k_sigma=2.0)
+    pc = S.pupil_curves(res, strong, k_sigma=2.0)
     t2 = np.maximum(pc.rho_px - strong.rho_s, 0) ** 2
     assert np.allclose(pc.r_o_mm, 0) and np.allclose(pc.r_o_hi_mm, 2 * t2 * 1e-4)
     assert np.allclose(pc.z_o_lo_mm, -2 * t2 * 2e-4)
     assert np.allclose(pc.truth_r_o_mm, strong.c2 * t2) and np.allclose(pc.truth_z_o_mm, strong.b2 * t2)
-    assert C.pupil_curves(pinhole_ocam(150.0)) is None
+    assert S.pupil_curves(pinhole_ocam(150.0)) is None
 
 
 def test_wrong_image_size_is_a_one_line_error(strong):
-    with pytest.raises(C.CompareError) as exc:
-        C.ray_error(strong, lm.resolve("pancam_strong@0.5"), grid=GRID)
+    with pytest.raises(CompareError) as exc:
+        S.ray_error(strong, lm.resolve("pancam_strong@0.5"), grid=GRID)
     assert "512x512" in str(exc.value) and "1024x1024" in str(exc.value) and "\n" not in str(exc.value)
-    with pytest.raises(C.CompareError, match="unknown alignment"):
-        C.ray_error(strong, strong, grid=GRID, align="sideways")
+    with pytest.raises(CompareError, match="unknown alignment"):
+        S.ray_error(strong, strong, grid=GRID, align="sideways")
 
 
 # --- held-out poses and the command line (through calib's result files) ---------------------------
@@ -278,7 +280,7 @@ def result_files(strong, tmp_path_factory):
 
 def test_held_out_poses_of_the_true_lens_reproject_exactly(strong, result_files):
     _, held = result_files
-    h = C.held_out(strong, held)
+    h = S.held_out(strong, held)
     assert h["n_poses"] == 2 and h["n"] == len(held)
     assert h["rms_coord"] < 1e-6
 
@@ -332,13 +334,13 @@ def test_alignment_inside_the_calibrated_field_ignores_the_rim(strong):
     the field stays exact; aligned over the whole circle, the rim's error leaks inward."""
     result = central_copy(strong)
     field = float(strong.zenith(strong.rho_s)) - 1.0
-    inside = C.ray_error(result, strong, grid=GRID, field_deg=field)
+    inside = S.ray_error(result, strong, grid=GRID, field_deg=field)
     px = inside.pixels[inside.pixels["in_field"]]
     assert px["reproj_1m_px"].max() < 1e-6 and px["ray_dist_mm"].max() < 1e-6
     s = inside.summary()
     assert s["reproj_1m_field_max_px"] == pytest.approx(px["reproj_1m_px"].max())
     assert s["ray_dist_max_mm"] > 1.0 and s["reproj_1m_max_px"] > 0.1     # the rim still shows its error
-    whole = C.ray_error(result, strong, grid=GRID)
+    whole = S.ray_error(result, strong, grid=GRID)
     leaked = whole.pixels[whole.pixels["zenith_deg"] <= field]["reproj_1m_px"].max()
     assert leaked > 1e-3
 
@@ -349,5 +351,5 @@ def test_param_errors_compare_in_the_calibrators_affine_gauge():
 
     truth = lm.examples.example_lens("ame")           # e = -0.001
     assert truth.affine[2] != 0
-    table = C.param_errors(gauge_fixed(truth), truth).set_index("param")
+    table = S.param_errors(gauge_fixed(truth), truth).set_index("param")
     assert np.all(np.abs(table["error"]) <= 1e-9 * np.maximum(1.0, np.abs(table["truth"])))

@@ -14,7 +14,7 @@ import pytest
 import lens_models as lm
 from harness.pipeline import StudyConfig, run_study
 from lens_models.examples import raytable_from
-from reports import compare as C
+from reports import stats as S
 from tests.conftest import ROOT
 
 pytestmark = [pytest.mark.slow, pytest.mark.mitsuba]
@@ -32,9 +32,9 @@ def noise_bound_px(fit, truth, field_deg, sigma_px, dist_mm=1000.0, grid=48):
     """Per-pixel predicted reprojection error (px) of the fitted lens at truth points at dist_mm,
     for corner noise sigma_px (the calibrator's covariance rescaled from its own sigma, which a
     misfit would inflate, to the detector's measured error)."""
-    _, _, q = C.pixel_grid(truth, fit.lens, grid)
+    _, _, q = S.pixel_grid(truth, fit.lens, grid)
     rays = truth.unproject(q.reshape(-1, 2))
-    ok = rays.valid & (C.zenith_of(rays.direction) <= field_deg)
+    ok = rays.valid & (S.zenith_of(rays.direction) <= field_deg)
     P = rays.origin[ok] + dist_mm * rays.direction[ok]
     _, valid, _, J = fit.lens.project(P, jac=True)
     if "rho_s" in fit.param_names:           # rho_s is fitted too; project has no analytic d/d rho_s

@@ -37,7 +37,7 @@ def test_shift_scale_multiplies_the_pupil_only(tmp_path):
     m = truth_lens(StudyConfig(lens="pancam_strong", shift_scale=2.5))
     assert m.b2 == pytest.approx(2.5 * base.b2, rel=1e-15) and m.c2 == pytest.approx(2.5 * base.c2, rel=1e-15)
     assert np.array_equal(m.poly, base.poly) and m.hh.tolist() == base.hh.tolist()
-    with pytest.raises(ConfigError, match="needs an ame truth"):
+    with pytest.raises(ConfigError, match="needs a truth lens with pupil terms"):
         lm.save(example_lens("ocam"), tmp_path / "ocam.toml")
         truth_lens(StudyConfig(lens=str(tmp_path / "ocam.toml"), shift_scale=2.0))
 

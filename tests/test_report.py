@@ -9,8 +9,10 @@ from scipy.optimize import least_squares
 
 import lens_models as lm
 import lens_models.examples  # noqa: F401  (lm.examples)
-from reports import compare as C
+from reports import CompareError
+from reports import stats as S
 from reports import report as R
+from calib.pupil import classify
 
 GRID = 48
 
@@ -95,7 +97,7 @@ def test_summary_keys_and_consistency_with_tables(case, written):
         assert k in js, k
     assert js["timings"] == {"calibrate_s": 1.5} and js["versions"] == {"hhcal": "test"}
     for label, (_, _, res) in results.items():
-        direct = C.residual_stats(res.du, res.dv)
+        direct = S.residual_stats(res.du, res.dv)
         key = "rms_central" if label == "ocam" else "rms_ame"
         assert js[key] == pytest.approx(direct["rms_coord"], rel=1e-12)
         regions = pd.read_csv(out / f"{label}_regions.csv").set_index("region")
@@ -103,8 +105,8 @@ def test_summary_keys_and_consistency_with_tables(case, written):
         assert js["regions"][label]["HF"]["rms_coord"] == pytest.approx(regions.loc["HF", "rms_coord"], rel=1e-9)
         assert js["regions"][label]["NF"]["n"] + js["regions"][label]["HF"]["n"] == direct["n"]
         assert js["table1"][label]["sd_x"] == pytest.approx(direct["sd_x"], rel=1e-12)
-        field = C.with_true_zenith(results[label][2], truth)["zenith_true"].quantile(C.FIELD_QUANTILE)
-        ray = C.ray_error(results[label][0], truth, grid=GRID, field_deg=field).summary()
+        field = S.with_true_zenith(results[label][2], truth)["zenith_true"].quantile(S.FIELD_QUANTILE)
+        ray = S.ray_error(results[label][0], truth, grid=GRID, field_deg=field).summary()
         assert js["ray_error"][label]["field_deg"] == pytest.approx(field, rel=1e-12)
         assert js["ray_error"][label]["angle_p95_deg"] == pytest.approx(ray["angle_p95_deg"], rel=1e-12)
     t1 = pd.read_csv(out / "table1.csv")
@@ -147,20 +149,20 @@ def test_report_is_deterministic(case, written, tmp_path):
     (-1e-3, float("nan"), 0.0, float("nan"), "not_constrained"),
 ])
 def test_verdict_on_clear_cut_numbers(c2, std, p, edge_std, verdict):
-    assert R.pupil_verdict(c2, std, p, edge_std) == verdict
+    assert classify(c2, std, p, edge_std) == verdict
 
 
 def _ame_with(fit, c2=-4e-3):
     m = lm.resolve("pancam_strong@0.25")
     p = m.params.copy()
-    p[5 + m.poly.size + 2] = c2
+    p[m.param_names.index("c2")] = c2
     m = m.with_params(p)
     m.fit = fit
     return m
 
 
 def test_pupil_observability_reads_the_nested_test():
-    lens = _ame_with({"std": {"c2": 2e-3, "b2": 1e-3}, "pupil": {"test": "F", "statistic": 1.2, "p_value": 0.3}})
+    lens = _ame_with({"std": {"c2": 2e-3, "b2": 1e-3}, "nested": {"test": "F", "f_stat": 1.2, "p_value": 0.3}})
     p = R.pupil_observability(lens)
     assert p["test_test"] == "F" and p["test_p_value"] == 0.3 and p["test_source"] == "calibrator"
     t2 = (lens.rho_max - lens.rho_s) ** 2
@@ -184,11 +186,11 @@ def test_pupil_observability_falls_back_to_a_wald_test_and_scores_truth():
 
 def test_bad_inputs_are_one_line_errors(case, tmp_path):
     truth, results = case
-    with pytest.raises(C.CompareError, match="at least one result"):
+    with pytest.raises(CompareError, match="at least one result"):
         R.write_report(tmp_path, truth=truth, results={})
-    with pytest.raises(C.CompareError, match="triple"):
+    with pytest.raises(CompareError, match="triple"):
         R.write_report(tmp_path, truth=truth, results={"ocam": 3.0})
-    with pytest.raises(C.CompareError) as exc:
+    with pytest.raises(CompareError) as exc:
         R.write_report(tmp_path, truth="pancam_strong@0.5", results=results, grid=GRID)
     assert "\n" not in str(exc.value) and "1024x1024" in str(exc.value)
     with pytest.raises(lm.LensFileError):
