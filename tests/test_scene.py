@@ -219,7 +219,22 @@ def test_truth_visibility_is_exact(lens):
     if inside_field.any():   # projectable but not visible: must be off the sensor
         u, v = q[inside_field].T
         assert np.all((u < -0.5) | (u > w - 0.5) | (v < -0.5) | (v > h - 0.5))
-    # zenith column: the ray's zenith where visible
-    assert np.allclose(truth.loc[vis, "zenith_deg"], lens.zenith_deg_of_pixel(q[vis]))
+    # zenith column: the zenith of the chief ray through the corner, re-derived here from the lens
+    # file's numbers (SPEC 2.2: the pupil point of the pixel's rho; origin 0 for a central lens),
+    # as the direction from that origin to the 3-D corner
+    d = lm.to_dict(lens)
+    origin = np.zeros((int(vis.sum()), 3))
+    if "ame" in d:
+        c, dd, e = d["affine"]
+        A = np.array([[1.0, e], [dd, c]])
+        xy = np.linalg.solve(A, (q[vis] - np.asarray(d["center"])).T).T
+        rho = np.hypot(xy[:, 0], xy[:, 1])
+        t2 = np.maximum(rho - d["ame"]["rho_s"], 0.0) ** 2
+        r_o = d["ame"]["c2"] * t2 / np.where(rho > 0, rho, 1.0)
+        origin = np.column_stack([r_o * xy[:, 0], r_o * xy[:, 1], d["ame"]["z_a"] + d["ame"]["b2"] * t2])
+    ray = P[vis] - origin
+    zen = np.degrees(np.arctan2(np.hypot(ray[:, 0], ray[:, 1]), ray[:, 2]))
+    # the corner lies on the lens ray within 1e-6 mm (above), >= 100 mm away: 1e-8 rad, 1e-6 deg
+    np.testing.assert_allclose(truth.loc[vis, "zenith_deg"], zen, rtol=0, atol=1e-6)
     if isinstance(lens, lm.KbModel):
         assert (~vis).sum() > 0 and inside_field.sum() > 0, "the cropped kb sensor must cut some corners"
