@@ -111,7 +111,8 @@ class Prescription:
     sensor_decenter: tuple = (0.0, 0.0)
     sensor_tilt: tuple = (0.0, 0.0)
     draw: dict = field(default_factory=dict)
-    path: str | None = None        # the file it was read from (not part of the design)
+    path: str | None = field(default=None, compare=False)      # the file it was read from (not the design)
+    sha256: str | None = field(default=None, compare=False)    # of that file's text
 
     def __post_init__(self):
         validate(self)
@@ -135,9 +136,12 @@ class Prescription:
                 and not any(self.sensor_decenter) and not any(self.sensor_tilt))
 
     def nominal(self) -> "Prescription":
-        """The same design without any decentre or tilt."""
+        """The same design without any decentre or tilt (no file: it is another design)."""
+        if self.symmetric:
+            return self
         surfs = tuple(replace(s, decenter=(0.0, 0.0), tilt=(0.0, 0.0)) for s in self.surfaces)
-        return replace(self, surfaces=surfs, groups=(), sensor_decenter=(0.0, 0.0), sensor_tilt=(0.0, 0.0), draw={})
+        return replace(self, surfaces=surfs, groups=(), sensor_decenter=(0.0, 0.0), sensor_tilt=(0.0, 0.0), draw={},
+                       path=None, sha256=None)
 
     def indices(self) -> tuple[np.ndarray, np.ndarray]:
         """Refractive index before and after every row."""
@@ -205,10 +209,12 @@ class Prescription:
     def dumps(self) -> str:
         return dumps(self)
 
-    def save(self, path) -> None:
+    def save(self, path) -> "Prescription":
+        """Write the file; returns the prescription as read back from it (with its path)."""
         from common.atomic import atomic_write_text
 
         atomic_write_text(Path(path), dumps(self))
+        return load(path)
 
 
 # --- validation --------------------------------------------------------------------------------
@@ -251,12 +257,15 @@ def validate(p: Prescription) -> None:
         raise LensFileError(f"units must be \"mm\", got {p.units!r}")
 
 
-def check_chief_ray(p: Prescription, field_deg: float = 1.0) -> None:
-    """A chief ray at a small field angle must cross the stop centre and reach the image:
-    raise LensFileError naming the surface where it is lost."""
+def check_chief_ray(p: Prescription, field_deg: float | None = None, clip: bool = False) -> None:
+    """The meridional chief rays must cross the stop centre and reach the image up to field_deg
+    (default: the design's half field, full_field_deg / 2, else 1 deg): LensFileError naming the
+    surface where they are lost otherwise."""
     from .trace import chief_ray_report
 
-    msg = chief_ray_report(p, field_deg)
+    if field_deg is None:
+        field_deg = p.full_field_deg / 2 if p.full_field_deg else 1.0
+    msg = chief_ray_report(p, field_deg, clip)
     if msg:
         raise LensFileError(msg)
 
@@ -346,11 +355,15 @@ def from_dict(d: dict, path: str | None = None) -> Prescription:
 
 
 def loads(text: str, source: str = "prescription", path: str | None = None) -> Prescription:
+    import hashlib
+
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise LensFileError(f"{source}: not valid TOML ({exc})") from None
-    return from_dict(d, path)
+    p = replace(from_dict(d, path), sha256=hashlib.sha256(text.encode("utf-8")).hexdigest())
+    check_chief_ray(p)
+    return p
 
 
 def load(path) -> Prescription:

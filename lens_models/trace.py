@@ -263,23 +263,32 @@ def _first_failure(why) -> str:
     return "is lost"
 
 
-def chief_ray_report(presc: Prescription, field_deg: float = 1.0) -> str:
-    """'' if a meridional chief ray of about field_deg reaches both object space and the image
-    through the stop centre, else a one-line reason."""
+def chief_ray_report(presc: Prescription, field_deg: float = 1.0, clip: bool = False) -> str:
+    """'' if the meridional chief rays reach field_deg (deg) both from object space to the stop
+    centre and from there to the image, else a one-line reason naming the surface."""
     try:
-        sysm = System(presc)
+        sysm = System(presc, 0.0, clip)
     except ZeroDivisionError:
         return "the paraxial trace is degenerate (an afocal or zero-power system)"
-    w = np.array([math.sin(math.radians(field_deg)) * 0.3])
+    w = np.linspace(0.0, 0.999, 2001)
+    zero = 0.0 * w
+    _, d, ok_o = sysm.to_object(w, zero)
+    _, _, ok_i = sysm.to_sensor(w, zero)
+    zen = np.degrees(np.arccos(np.clip(-d[2], -1.0, 1.0)))
+    ok = ok_o & ok_i
+    k = int(np.argmin(ok)) if not ok.all() else len(w)
+    reached = float(np.max(zen[:k])) if k > 0 else 0.0
+    if reached >= field_deg:
+        return ""
+    kk = min(k, len(w) - 1)
     why = []
-    _, d, ok = sysm.to_object(w, 0.0 * w, NUMPY, why)
-    if not ok.all():
-        return f"a chief ray cannot reach the stop from object space: traced back from the stop centre it {_first_failure(why)}"
-    why = []
-    _, _, ok = sysm.to_sensor(w, 0.0 * w, NUMPY, why)
-    if not ok.all():
-        return f"a chief ray through the stop centre cannot reach the image: it {_first_failure(why)}"
-    return ""
+    if not ok_o[kk]:
+        sysm.to_object(w[kk:kk + 1], zero[kk:kk + 1], NUMPY, why)
+        return (f"a chief ray at {field_deg:g} deg cannot reach the stop: beyond {reached:.2f} deg, traced back "
+                f"from the stop centre it {_first_failure(why)}")
+    sysm.to_sensor(w[kk:kk + 1], zero[kk:kk + 1], NUMPY, why)
+    return (f"a chief ray at {field_deg:g} deg cannot reach the image through the stop centre: beyond "
+            f"{reached:.2f} deg it {_first_failure(why)}")
 
 
 def lost_reason(sysm: System, wx, wy, backward: bool) -> str:

@@ -39,11 +39,11 @@ from .radial import RadialModel
 from .trace import System, lost_reason
 
 SAMPLINGS = ("chief", "aperture")
-TABLE_KEYS = {"prescription", "pixel_pitch_mm", "image_plane_shift_mm", "sampling", "f_number", "focus_mm",
-              "clip_semi_diameters"}
+TABLE_KEYS = {"prescription", "prescription_sha256", "pixel_pitch_mm", "image_plane_shift_mm", "sampling", "f_number",
+              "focus_mm", "clip_semi_diameters"}
 _TABLE_NODES = 1025            # rho nodes of the chief-ray table (measured error: see tests/test_traced.py)
 _SCAN = 4001                   # w scan of the meridional chief rays when a lens is built
-_ITER_NUMPY = 10               # full-trace fixed-point steps (numpy: converges to ~1e-15 mm)
+_ITER_NUMPY = 10               # full-trace fixed-point steps in double (converges to ~1e-15 mm)
 _ITER_JIT = 3                  # in the Dr.Jit kernel (float32 reaches its floor, ~1e-3 px, in 2)
 _PROJECT_NEWTON = 8
 
@@ -178,7 +178,7 @@ class TracedModel(LensModel):
         if self.focus_mm is not None:
             shift = prescription.focus_shift(self.focus_mm)
         self.shift = shift            # the one in force
-        presc_mod.check_chief_ray(prescription)
+        presc_mod.check_chief_ray(prescription, self.max_zenith_deg, self.clip)
         self.system = System(prescription, shift, self.clip)
         self.symmetric = prescription.symmetric
         self.nominal_system = self.system if self.symmetric else System(prescription.nominal(), shift, self.clip)
@@ -283,7 +283,7 @@ class TracedModel(LensModel):
         ys = (v - cy) * p
         gx, gy = self._w_guess(xs, ys, ops)
         wx, wy = gx, gy
-        n = iters or (_ITER_NUMPY if ops is NUMPY else _ITER_JIT)
+        n = iters or (_ITER_NUMPY if ops.eps < 1e-10 else _ITER_JIT)      # double: numpy or Dr.Jit Float64
         ok = None
         for _ in range(n):
             hx, hy, ok = sysm.to_sensor(wx, wy, ops)
@@ -500,6 +500,10 @@ def from_lens_dict(size, center, tab: dict, source: str, max_zenith_deg, name=""
             raise LensFileError(f"missing key traced.{k}")
     path = resolve_prescription(tab["prescription"], source)
     presc = presc_mod.load(path)
+    want = tab.get("prescription_sha256")
+    if want is not None and want != presc.sha256:
+        raise LensFileError(f"traced.prescription {path} has changed since this lens file was written "
+                            f"(sha256 {presc.sha256[:12]}..., the file records {str(want)[:12]}...)")
     clip = tab.get("clip_semi_diameters", False)
     if not isinstance(clip, bool):
         raise LensFileError(f"traced.clip_semi_diameters must be true or false, got {clip!r}")
@@ -514,7 +518,8 @@ def to_lens_dict(m: TracedModel) -> dict:
     if not m.prescription.path:
         raise LensFileError("this traced lens's prescription has no file: write it first (Prescription.save) "
                             "and build the lens from that file")
-    tab = {"prescription": str(Path(m.prescription.path).resolve()), "pixel_pitch_mm": m.pitch,
+    tab = {"prescription": str(Path(m.prescription.path).resolve()), "prescription_sha256": m.prescription.sha256,
+           "pixel_pitch_mm": m.pitch,
            "image_plane_shift_mm": m.image_plane_shift_mm, "sampling": m.sampling}
     if m.f_number is not None:
         tab["f_number"] = m.f_number
