@@ -221,10 +221,22 @@ def test_dataset_files_and_truth(small_dataset):
     png = read_image(ds.image_paths[0].with_suffix(".png"))
     assert exr.dtype == np.float32 and exr.shape == (512, 512)
     assert np.abs(exr - png).max() <= 0.5 / 255 + 1e-6
-    # the truth is the lens's own projection
-    from common.tables import board_to_camera
-    q, ok = ds.lens.project(board_to_camera(ds.poses, vis))
-    assert ok.all() and np.array_equal(q, vis[["u", "v"]].to_numpy())
+    # the truth pixels against the written lens and poses by the other code path: each corner, moved
+    # into the camera frame by OpenCV's Rodrigues (not the project's rotations), must lie on the lens
+    # ray that unproject gives for its truth pixel, in front of the ray's origin
+    import cv2
+    P = np.empty((len(vis), 3))
+    for k, r in enumerate(vis.merge(ds.poses, on="pose").itertuples()):
+        R, _ = cv2.Rodrigues(np.array([r.rx, r.ry, r.rz], float))
+        P[k] = R @ np.array([r.X, r.Y, r.Z], float) + np.array([r.tx, r.ty, r.tz], float)
+    rays = ds.lens.unproject(vis[["u", "v"]].to_numpy())
+    w = P - rays.origin
+    along = np.sum(w * rays.direction, axis=1)
+    miss = np.linalg.norm(w - along[:, None] * rays.direction, axis=1)
+    assert rays.valid.all() and (along > 0).all()
+    # float64 projections: 1e-9 rad off the ray is under 2e-7 px (this lens has >= 0.37 deg/px); a
+    # half-pixel convention slip or a wrong pose is >= 1e-3 rad
+    assert (miss / along).max() < 1e-9, f"max angle off the ray {(miss / along).max():.3g} rad"
 
 
 def test_same_inputs_give_identical_outputs_and_a_cache_hit(small_dataset, tmp_path):
