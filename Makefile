@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	@bash .ci/system-deps.sh
 	@test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e .
+	$(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
 test: $(STAMP)
