@@ -461,3 +461,57 @@ def test_sensor_rays_equal_unproject(which, presc, draw, rng):
     # the draw's origin is its front-surface point moved ~90 mm along the ray: the float32
     # direction error (3.5e-6) times that lever; the lines themselves agree to 1e-5 mm there
     assert np.max(np.abs(o - ref.origin)[both]) < (1e-4 if which == "symmetric" else 5e-4)
+
+
+# --- a render through the traced lens --------------------------------------------------------------
+
+@pytest.mark.mitsuba
+@pytest.mark.slow
+def test_render_seeded_detection_lands_on_the_chief_ray_truth_in_every_zenith_bin(presc, tmp_path, rng):
+    """The issue's render check, as for AME lenses (tests/test_render.py): the Nikkor at 512 px
+    (0.0471 mm pixels: the 220-degree circle 248 px in radius), ci_small's boards to 110 deg, 16
+    spp; seeded refinement from truth + U(-0.5, 0.5) px lands within 0.15 px of the chief-ray
+    truth for >= 95% of the corners of every 20-degree bin, median below 0.05 px (a wrong sign,
+    half pixel or pupil gives 0.5-1 px). Corners within 3 px of the rim are not judged."""
+    pytest.importorskip("mitsuba")
+    import pandas as pd
+
+    from harness import detect as D
+    from harness import render as hr
+    from harness.dataset import load_dataset, read_image
+    from scenes.scene import load_scene
+
+    from conftest import ROOT
+
+    d = load_scene(ROOT / "scenes" / "ci_small.toml").to_dict()
+    d["poses"]["zenith_deg"] = [0.0, 110.0]
+    d["poses"]["count"] = 8
+    d["render"]["image_scale"] = 1.0
+    d["render"]["spp"] = 16
+    d["lens"] = ""
+    sc = load_scene(d)
+    lens = TracedModel((512, 512), None, 110.0, presc, 11.69026 / 248.0, name="nikkor6_512")
+    ds = load_dataset(hr.render_dataset(lens, sc, tmp_path / "nikkor", progress=False))
+    assert isinstance(ds.lens, TracedModel)
+    rows = []
+    for k, path in enumerate(ds.image_paths):
+        tp = ds.truth[ds.truth["pose"] == k]
+        uv = tp[["u", "v"]].to_numpy()
+        vis = tp["visible"].to_numpy() == 1
+        seed = np.where(vis[:, None], uv, np.nan)
+        start = seed + rng.uniform(-0.5, 0.5, uv.shape)
+        res = D.detect_seeded(read_image(path), D.board_from_inner(sc.board.inner, sc.board.square_mm), seed, start,
+                              valid=D.image_circle_mask(ds.lens))
+        err = np.linalg.norm(res.uv[vis] - uv[vis], axis=1)
+        rows.append(pd.DataFrame({"zen": tp["zenith_deg"][vis], "err": np.where(np.isfinite(err), err, np.inf),
+                                  "rim": ds.lens.rho_max - tp["rho_px"].to_numpy()[vis]}))
+    r = pd.concat(rows)
+    r = r[r["rim"] > 3.0]
+    r["bin"] = (r["zen"] // 20 * 20).astype(int)
+    frac = r.groupby("bin")["err"].apply(lambda e: np.mean(e < 0.15))
+    median = r.groupby("bin")["err"].median()
+    print("traced render check per bin: n", r.groupby("bin").size().to_dict(), "median px", median.round(4).to_dict(),
+          "within 0.15 px", frac.round(3).to_dict())
+    assert set(frac.index) >= {0, 20, 40, 60, 80, 100}, f"bins covered: {sorted(frac.index)}"
+    assert (median < 0.05).all(), f"median error per bin: {median.round(3).to_dict()}"
+    assert (frac >= 0.95).all(), f"fraction within 0.15 px per bin: {frac.round(3).to_dict()}"
