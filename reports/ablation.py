@@ -34,11 +34,12 @@ import numpy as np
 import pandas as pd
 
 from common.atomic import atomic_write_text
+from harness.sweep.factors import CONFIG_FACTORS, FACTORS as SWEEP_FACTORS
 from reports import plots
 from reports.plots import plt
 
-FACTORS = ("lens", "shift_scale", "central_order", "ame_variant", "rho_s", "noise_px", "corners", "spp", "n_poses",
-           "distance_mm", "pose_mode", "held_out_every", "tilt_deg")
+# the sweep's factors (harness.sweep.factors), the lens first: a report tells lenses apart before anything else
+FACTORS = ("lens", *(f for f in SWEEP_FACTORS if f != "lens"))
 NUMERIC_X = ("shift_scale", "central_order", "noise_px", "n_poses", "spp")
 MAX_LINES = 8
 MAX_TABLE_ROWS = 60
@@ -121,7 +122,7 @@ def crossing_shifts(df: pd.DataFrame) -> list[dict]:
 
 # --- figures --------------------------------------------------------------------------------------
 
-HUE_PRIORITY = ("lens", "central_order", "shift_scale", "pose_mode", "noise_px", "ame_variant", "rho_s", "n_poses",
+HUE_PRIORITY = ("lens", "central_order", "shift_scale", "pose_mode", "noise_px", "ame_variant", *CONFIG_FACTORS, "n_poses",
                 "distance_mm")
 
 

@@ -142,8 +142,20 @@ def test_rho_s_fixed_is_the_truth_value_and_number_is_used():
     sw = parse(sweep_text("rho_s = ['optimised', 'fixed', 150.0]", seeds="[1]"))
     c = expand(sw)
     assert "rho_s" not in c[0].study["calib"].get("ame", {})
-    assert c[1].study["calib"]["ame"]["rho_s"] == lm.resolve("pancam_like@0.25").rho_s
+    assert c[1].study["calib"]["ame"]["rho_s"] == lm.resolve("pancam_like@0.25").config()["rho_s"]
     assert c[2].study["calib"]["ame"]["rho_s"] == 150.0
+
+
+def test_rho_s_fixed_needs_a_truth_that_has_it(tmp_path):
+    from lens_models.examples import example_lens
+
+    lm.save(example_lens("ocam"), tmp_path / "ocam.toml")
+    text = sweep_text("rho_s = ['fixed']", '[scene_overrides]\n"poses.zenith_deg" = [0.0, 90.0]',
+                      seeds="[1]").replace('"pancam_like"', '"ocam.toml"')
+    with pytest.raises(SweepError) as e:
+        expand(parse(text, tmp_path))
+    msg = str(e.value)
+    assert "has no rho_s: give a number" in msg and "\n" not in msg, msg
 
 
 def test_ame_variant_maps_to_calib_options():

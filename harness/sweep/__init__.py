@@ -15,7 +15,7 @@ A sweep file (TOML, strict keys) names a base study and a [factors] table of lis
     [scene_overrides]                          # optional: dotted scene keys, fixed for every cell
     "poses.tilt_deg" = [0.0, 40.0]
     [calib]                                    # optional: fixed calib.calibrate options per model
-    ame = { rho_s_grid = 7 }
+    ame = { nested = false }
     [factors]                                  # lists of levels, crossed in this order
     shift_scale = [0.0, 1.0, 2.0]              # multiplies the truth's b2, c2
     central_order = [4, 6]                     # polynomial order of the central fit (and AME's f_N)
@@ -40,7 +40,7 @@ one, the scene's lens. The scene's render.image_scale scales it (also for corner
 
 Factors (FACTORS in harness/sweep/factors.py): shift_scale, central_order, ame_variant ("both", "pupil": pupil shift
 without the hyper-hemispherical polynomial, "hh": the two-region polynomial without the pupil),
-rho_s ("optimised": the calibrator's search; "fixed": at the truth's rho_s; or a number in px),
+rho_s ("optimised": the calibrator's search; "fixed": at the truth's value; or a number in px),
 noise_px, corners ("truth": exact projections + noise, no rendering; "seeded"; "blind"), spp,
 n_poses, distance_mm (a level is one range [lo, hi] or a list of ranges), pose_mode ("uniform"
 or "near_far"), lens, held_out_every, tilt_deg (a range).

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import lens_models as lm
 from common.jsonfile import json_default
-from harness.sweep.factors import AME_VARIANTS, SweepError
+from harness.sweep.factors import AME, AME_VARIANTS, CONFIG_FACTORS, SweepError
 from harness.sweep.spec import Sweep, resolve_file
 
 CELL_VERSION = 1            # bump when a change alters what a cell computes: invalidates every cell id
@@ -90,28 +90,30 @@ def apply_pose_factors(scene: dict, levels: dict) -> dict:
 
 
 def _calib_options(sweep: Sweep, levels: dict, truth) -> dict:
-    """Per-model calib options: the sweep's [calib] plus the ame_variant and rho_s levels."""
+    """Per-model calib options: the sweep's [calib] plus the ame_variant and CONFIG_FACTORS levels."""
     import calib
 
     known = {f.name for f in dataclasses.fields(calib.Options)}
     opts = copy.deepcopy(sweep.calib)
-    ame = dict(opts.get("ame", {}))
+    ame = dict(opts.get(AME, {}))
     variant = levels.get("ame_variant", "both")
     for k, v in AME_VARIANTS[variant].items():
         if k not in known:
             raise SweepError(f"ame_variant = {variant!r} needs the calibration option {k!r}, which calib.Options "
                              f"does not have (known: {', '.join(sorted(known))})")
         ame[k] = v
-    rho_s = levels.get("rho_s", "optimised")
-    if rho_s == "fixed":
-        if getattr(truth, "rho_s", None) is None:
-            raise SweepError(f"rho_s = 'fixed' fixes it at the truth's rho_s, but the truth lens {truth.name!r} "
-                             "is not an ame lens: give a number in px")
-        ame["rho_s"] = float(truth.rho_s)
-    elif rho_s != "optimised":
-        ame["rho_s"] = float(rho_s)
+    for key in CONFIG_FACTORS:
+        level = levels.get(key, "optimised")
+        if level == "fixed":
+            truth_config = truth.config()
+            if key not in truth_config:
+                raise SweepError(f"{key} = 'fixed' fixes it at the truth's value, but the truth lens {truth.name!r} "
+                                 f"({truth.model_name}) has no {key}: give a number")
+            ame[key] = float(truth_config[key])
+        elif level != "optimised":
+            ame[key] = float(level)
     if ame:
-        opts["ame"] = ame
+        opts[AME] = ame
     for model, o in opts.items():
         bad = sorted(set(o) - known)
         if bad:
@@ -128,7 +130,7 @@ def _effective(levels: dict, study: dict, scene: dict) -> dict:
     ranges = p["distance_ranges_mm"] if p["mode"] == "near_far" else [p["distance_mm"]]
     eff = {
         "shift_scale": study["shift_scale"], "central_order": study["central_order"],
-        "ame_variant": levels.get("ame_variant", "both"), "rho_s": levels.get("rho_s", "optimised"),
+        "ame_variant": levels.get("ame_variant", "both"), **{k: levels.get(k, "optimised") for k in CONFIG_FACTORS},
         "noise_px": study["noise_px"], "corners": study["corners"], "spp": scene["render"]["spp"],
         "n_poses": p["count"], "distance_mm": levels.get("distance_mm", ranges), "pose_mode": p["mode"],
         "lens": levels.get("lens") or scene.get("lens") or "pancam_like", "held_out_every": study["held_out_every"], "tilt_deg": p["tilt_deg"],
@@ -166,7 +168,7 @@ def study_kwargs(study: dict) -> dict:
     return kw
 
 
-def make_study(sweep: Sweep, allv: dict, seed: int, base_scene: dict) -> dict:
+def make_study(sweep: Sweep, allv: dict, seed: int, base_scene: dict) -> tuple[dict, lm.LensModel]:
     """(StudyConfig fields as a plain dict, the observed truth lens) of one cell; validated here,
     before any work."""
     from harness.pipeline import ConfigError, StudyConfig, scene_dict, truth_lens

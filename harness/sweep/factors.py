@@ -5,6 +5,7 @@ import math
 
 from common.errors import HhcalError
 
+AME = "ame"                 # the model family whose calibration options ame_variant and CONFIG_FACTORS set
 AME_VARIANTS = {"both": {}, "pupil": {"hh": False}, "hh": {"pupil": False}}
 POSE_MODES = ("uniform", "near_far")
 CORNER_SOURCES = ("truth", "seeded", "blind")
@@ -49,7 +50,8 @@ def _ranges(key, v):
     return [_range(key, v)]
 
 
-def _rho_s(key, v):
+def _config_level(key, v):
+    """A level of a factor that sets a model configuration value (lens_models: model.config())."""
     if isinstance(v, str):
         return _choice(key, v, ("optimised", "fixed"), {"optimized": "optimised"})
     return check_number(key, v, lo=1e-9)
@@ -75,7 +77,7 @@ FACTORS = {
     "shift_scale": lambda k, v: check_number(k, v, lo=0),
     "central_order": lambda k, v: check_number(k, v, lo=2, integer=True),
     "ame_variant": lambda k, v: _choice(k, v, tuple(AME_VARIANTS), {"pupil_only": "pupil", "hh_only": "hh"}),
-    "rho_s": _rho_s,
+    "rho_s": _config_level,
     "noise_px": lambda k, v: check_number(k, v, lo=0),
     "corners": lambda k, v: _choice(k, v, CORNER_SOURCES),
     "spp": lambda k, v: check_number(k, v, lo=1, integer=True),
@@ -86,4 +88,6 @@ FACTORS = {
     "held_out_every": lambda k, v: check_number(k, v, lo=0, integer=True),
     "tilt_deg": _tilt,
 }
-# study keys that are constants only (not factors)
+# the factors named as the model configuration value they set (lens_models: config(); the calibrator's
+# option of that name): "optimised" leaves it to the calibrator, "fixed" holds it at the truth's value
+CONFIG_FACTORS = tuple(k for k, check in FACTORS.items() if check is _config_level)

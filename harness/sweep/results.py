@@ -9,7 +9,7 @@ import pandas as pd
 
 from common.atomic import atomic_write_text
 from harness.sweep.cells import CELL_VERSION, Cell, expand, fmt_level
-from harness.sweep.factors import FACTORS
+from harness.sweep.factors import CONFIG_FACTORS, FACTORS
 from harness.sweep.spec import Sweep
 
 SUMMARY = "summary.json"
@@ -84,7 +84,7 @@ def summary_row(s: dict) -> dict:
         if "rms_coord" in held:
             row[f"held_out_rms_{label}"] = held["rms_coord"]
         fit = (s.get("fit") or {}).get(label, {})
-        for k in ("converged", "iterations", "rho_s"):
+        for k in ("converged", "iterations", *CONFIG_FACTORS):
             if k in fit:
                 row[f"fit_{k}_{label}"] = fit[k]
     for mode, det in (s.get("detector") or {}).items():

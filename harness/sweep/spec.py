@@ -11,6 +11,7 @@ from pathlib import Path
 from common.errors import read_text
 from harness.sweep.factors import FACTORS, SweepError, check_number
 
+# study keys that are constants only (not factors)
 FIXED_KEYS = {"name", "description", "scene", "seeds", "models", "compare_seeded", "scene_overrides", "calib",
               "factors", "parts"}
 
