@@ -4,11 +4,17 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+import lens_models as lm
 from common.errors import HhcalError
-
 from common.tables import CORNER_COLUMNS
 
-MODELS = ("ocam", "ame", "kb", "pinhole")
+
+def calibration_models() -> list[str]:
+    """The models calib.calibrate fits: every registered lens model that is calibratable."""
+    return [n for n in lm.registered_models() if lm.model_class(n).calibratable]
+
+
+MODELS = tuple(calibration_models())        # those registered at import (the command line's choices)
 MIN_VIEWS = 3
 MIN_CORNERS_PER_VIEW = 8
 
@@ -28,8 +34,9 @@ def check_image_size(image_size):
 
 
 def check_model(model):
-    if model not in MODELS:
-        raise CalibError(f"unknown model {model!r} (known: {', '.join(MODELS)})")
+    known = calibration_models()
+    if model not in known:
+        raise CalibError(f"unknown model {model!r} (known: {', '.join(known)})")
 
 
 def check_corners(corners, image_size, min_views=MIN_VIEWS) -> pd.DataFrame:

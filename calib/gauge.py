@@ -27,20 +27,10 @@ def rotation(lens) -> np.ndarray:
 
 
 def gauge_fixed(lens):
-    """The same ocam or ame lens expressed with e = 0 (ideal plane rotated, polynomial rescaled)."""
+    """The same ocam or ame lens expressed with e = 0 (ideal plane rotated, radial terms rescaled)."""
     phi, s = _angle_scale(lens)
     c0, d0, e0 = lens.affine
     cp, sp_ = np.cos(phi), np.sin(phi)
     d1 = s * (d0 * cp + c0 * sp_)
     c1 = s * (c0 * cp - d0 * sp_)
-    i = np.arange(lens.poly.size)
-    poly = lens.poly * s ** (i - 1.0)
-    p = lens.params.copy()
-    p[2:5] = (c1, d1, 0.0)
-    n = lens.poly.size
-    p[5:5 + n] = poly
-    if lens.model_name == "ame":
-        za, b2, c2, h3, h4 = p[5 + n:10 + n]
-        p[5 + n:10 + n] = (za, b2 * s ** 2, c2 * s ** 2, h3 * s ** 2, h4 * s ** 3)
-        return lens.with_params(p, check=True, rho_s=lens.rho_s / s)
-    return lens.with_params(p, check=True)
+    return lens.rescaled_ideal(s, affine=(c1, d1, 0.0), check=True)

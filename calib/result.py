@@ -40,18 +40,9 @@ class CalibResult:
         return bool(self.lens.fit["converged"])
 
 
-def _limit_zenith(m) -> float:
-    """Largest zenith (deg) where the working model is still monotonic."""
-    if hasattr(m, "rho_max"):
-        return float(m.zenith(m.rho_max))
-    if hasattr(m, "theta_max"):
-        return float(np.degrees(m.theta_max))
-    return float(np.degrees(np.arctan(m.r_max)))
-
-
 def declared_lens(final_model, work, intr, obs_zenith_max):
     """The fitted lens with a declared image circle: observed zenith + 5 deg, inside the monotonic range."""
-    zen = min(obs_zenith_max + 5.0, _limit_zenith(work) - 1e-6, 180.0)
+    zen = min(obs_zenith_max + 5.0, work.monotonic_zenith_deg() - 1e-6, 180.0)
     zen = np.floor(zen * 100) / 100
     for _ in range(20):
         try:

@@ -1,7 +1,8 @@
 """A generic sparse Levenberg-Marquardt solver: residuals and a sparse Jacobian in, parameters out.
 
-It knows nothing about lenses. The caller gives ``fun(x) -> (r, J)`` with r (m,) and J an
-(m, n) scipy.sparse matrix (or dense array); the solver forms the normal equations
+It knows nothing about lenses. The caller gives ``fun(x, with_jac) -> (r, J)`` with r (m,)
+and J an (m, n) scipy.sparse matrix, a dense array or an ArrowJacobian (None when with_jac is
+false, or when the point has no usable Jacobian); the solver forms the normal equations
 J^T J (small: intrinsics plus six numbers per pose), damps them with Marquardt's diagonal,
 and keeps only steps that lower the cost. It supports
 
@@ -158,6 +159,27 @@ class _Normal:
             self.A = A.toarray()
             self.diag = np.diag(self.A).copy()
 
+    def _schur(self, active, lam, D):
+        """The damped system reduced to the global parameters (blocked form only).
+
+        Inactive parameters get a unit diagonal and no coupling (their step is 0); the blocks
+        are damped by lam D. Returns S = Agg - Agp App^-1 Apg, W = Agp App^-1, App^-1, Agp by
+        block (G, K, b) and the activity of the global and block parameters. Raises
+        LinAlgError when a block is singular.
+        """
+        G, K, b = self.G, self.K, self.block
+        a = active.astype(float)
+        ag, ap = a[:G], a[G:].reshape(K, b)
+        Agg = self.Agg * np.outer(ag, ag) + np.diag(lam * D[:G] * ag + (1 - ag))
+        Agp = self.Agp * np.outer(ag, ap.ravel())
+        App = self.App * (ap[:, :, None] * ap[:, None, :])
+        App = App + np.einsum("ki,ij->kij", lam * D[G:].reshape(K, b) * ap + (1 - ap), np.eye(b))
+        Pinv = np.linalg.inv(App)
+        Agp_b = Agp.reshape(G, K, b)
+        W = np.einsum("gkb,kbc->gkc", Agp_b, Pinv)                 # Agp App^-1
+        S = Agg - np.einsum("gkc,hkc->gh", W, Agp_b)
+        return S, W, Pinv, Agp_b, ag, ap
+
     def solve(self, lam, active, rhs=None):
         """Solve (A + lam D) dx = -g on the active parameters (others: dx = 0); None if singular."""
         g = self.g if rhs is None else rhs
@@ -173,20 +195,11 @@ class _Normal:
             dx[idx] = -sol
             return dx
         G, K, b = self.G, self.K, self.block
-        a = active.astype(float)
-        ag, ap = a[:G], a[G:].reshape(K, b)
-        Agg = self.Agg * np.outer(ag, ag) + np.diag(lam * D[:G] * ag + (1 - ag))
-        Agp = self.Agp * np.outer(ag, ap.ravel())
-        App = self.App * (ap[:, :, None] * ap[:, None, :])
-        App = App + np.einsum("ki,ij->kij", lam * D[G:].reshape(K, b) * ap + (1 - ap), np.eye(b))
-        gg, gp = g[:G] * ag, g[G:].reshape(K, b) * ap
         try:
-            Pinv = np.linalg.inv(App)
+            S, W, Pinv, Agp_b, ag, ap = self._schur(active, lam, D)
         except np.linalg.LinAlgError:
             return None
-        Agp_b = Agp.reshape(G, K, b)
-        W = np.einsum("gkb,kbc->gkc", Agp_b, Pinv)                 # Agp App^-1
-        S = Agg - np.einsum("gkc,hkc->gh", W, Agp_b)
+        gg, gp = g[:G] * ag, g[G:].reshape(K, b) * ap
         rhs_g = gg - np.einsum("gkc,kc->g", W, gp)
         dg = np.zeros(0)
         if G:
@@ -205,12 +218,8 @@ class _Normal:
             s = np.sqrt(np.diag(A))
             s[s == 0] = 1.0
             return idx, scipy.linalg.inv(A / np.outer(s, s)) / np.outer(s, s)
-        G, K, b = self.G, self.K, self.block
-        ap = active[G:].reshape(K, b).astype(float)
-        App = self.App * (ap[:, :, None] * ap[:, None, :]) + np.einsum("ki,ij->kij", 1 - ap, np.eye(b))
-        Agp_b = (self.Agp * ap.ravel()[None, :]).reshape(G, K, b)
-        W = np.einsum("gkb,kbc->gkc", Agp_b, np.linalg.inv(App))
-        S = self.Agg - np.einsum("gkc,hkc->gh", W, Agp_b)
+        G = self.G
+        S = self._schur(active, 0.0, np.ones(self.n))[0]
         idx = np.nonzero(active[:G])[0]
         S = S[np.ix_(idx, idx)]
         s = np.sqrt(np.abs(np.diag(S)))

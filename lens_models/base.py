@@ -207,6 +207,13 @@ class LensModel:
         """Largest zenith (deg) of the model's monotonic range (max_zenith_deg by default)."""
         return self.max_zenith_deg
 
+    @classmethod
+    def init_from_points(cls, image_size, center, P, uv, max_zenith_deg):
+        """A first model (check=False) fitted to camera-frame points P (n, 3) and their pixels uv
+        (n, 2), the distortion centre given: how a calibrator without a pipeline of its own for
+        this family starts (calib.fit.points). None when the data admit no such model."""
+        raise NotImplementedError(f"{cls.model_name} declares no init_from_points")
+
     problem = None      # why the zenith map is not usable up to max_zenith_deg (check=False), else None
 
     # --- lens-file schema (SPEC 3): the model's own keys ---------------------------------------

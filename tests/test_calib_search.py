@@ -11,17 +11,18 @@ import numpy as np
 import pytest
 
 import calib
-import calib.pipelines as pl
+from calib.fit import Options
+from calib.fit.ame_search import AmeSearch
 import lens_models as lm
 from calib.synthetic import synthetic_set
 from calib.solver import SolveResult
 
 
-class _Profile(pl._AmeSearch):
+class _Profile(AmeSearch):
     """The search alone, on a known profile: cost(rho_s) instead of a joint fit."""
 
     def __init__(self, f):
-        self.f, self.cache, self.opts = f, {}, pl.Options()
+        self.f, self.cache, self.opts = f, {}, Options()
 
     def cost(self, rho_s):
         self.cache.setdefault(float(rho_s), self.f(rho_s))
@@ -48,12 +49,12 @@ def test_ame_rho_s_reaches_truth_and_noise_on_a_far_minimum():
     N = 2 * f["n_points"]
     assert abs(f["rho_s"] - truth.rho_s) < 2.0
     assert f["rms_coord"] < 1.1 * noise * np.sqrt(1 - f["n_params"] / N)
-    assert len(f["rho_s_curve"]["rho_s"]) >= pl.Options().rho_s_grid
+    assert len(f["rho_s_curve"]["rho_s"]) >= Options().rho_s_grid
 
 
 def _failing_nested(monkeypatch, fail_all):
     """Make the nested (no-pupil) fit fail at its starting point: the first try, or every try."""
-    real = pl._AmeSearch.refine
+    real = AmeSearch.refine
     calls = []
 
     def refine(self, x0, rho_s, bracket, lo, hi, label):
@@ -66,7 +67,7 @@ def _failing_nested(monkeypatch, fail_all):
                 return bad, self.problem(rho_s), lo, hi
         return real(self, x0, rho_s, bracket, lo, hi, label)
 
-    monkeypatch.setattr(pl._AmeSearch, "refine", refine)
+    monkeypatch.setattr(AmeSearch, "refine", refine)
     return calls
 
 
