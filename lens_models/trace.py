@@ -46,29 +46,61 @@ def _tup(R):
     return tuple(float(x) for x in R.ravel())
 
 
-def _to_local(s: _Surf, p, d, anchor):
-    """A ray given relative to the point `anchor` (lens frame) into the frame of surface s.
+@dataclass(frozen=True)
+class Frame:
+    """A frame in the lens: x_lens = R x + T (R row-major, None for the identity)."""
 
-    Positions are carried relative to the last surface met (its T), and the offset between two
-    anchors is computed here in double precision: a float32 kernel then never holds the large
-    axial coordinates (~200 mm, ulp 1.5e-5 mm) of the lens frame, only local ones."""
-    px = p[0] + (anchor[0] - s.T[0])
-    py = p[1] + (anchor[1] - s.T[1])
-    pz = p[2] + (anchor[2] - s.T[2])
-    if s.R is None:
-        return (px, py, pz), d
-    r = s.R   # local = R^T (global - T)
-    return ((r[0] * px + r[3] * py + r[6] * pz, r[1] * px + r[4] * py + r[7] * pz, r[2] * px + r[5] * py + r[8] * pz),
-            (r[0] * d[0] + r[3] * d[1] + r[6] * d[2], r[1] * d[0] + r[4] * d[1] + r[7] * d[2],
-             r[2] * d[0] + r[5] * d[1] + r[8] * d[2]))
+    R: tuple | None
+    T: tuple
 
 
-def _rot(s: _Surf, v):
-    if s.R is None:
+LENS = Frame(None, (0.0, 0.0, 0.0))
+_TRANSITIONS: dict = {}
+
+
+def _mat(R):
+    return np.eye(3) if R is None else np.array(R, dtype=np.float64).reshape(3, 3)
+
+
+def _transition(a, b):
+    """(M, c): the frame change x_b = M x_a + c (M None: the identity), computed in double.
+
+    Rays are carried in the frame of the last surface met, so a float32 kernel never holds the
+    large axial coordinates (~200 mm, ulp 1.5e-5 mm) of the lens frame, only local ones, and
+    one rotation (none inside a rigid group) takes a ray from one surface to the next."""
+    key = (a.R, a.T, b.R, b.T)
+    hit = _TRANSITIONS.get(key)
+    if hit is None:
+        Ra, Rb = _mat(a.R), _mat(b.R)
+        M = Rb.T @ Ra
+        c = Rb.T @ (np.asarray(a.T) - np.asarray(b.T))
+        hit = (None if np.array_equal(M, np.eye(3)) else tuple(float(x) for x in M.ravel()), tuple(float(x) for x in c))
+        _TRANSITIONS[key] = hit
+    return hit
+
+
+def _apply(M, v):
+    if M is None:
         return v
-    r = s.R
-    return (r[0] * v[0] + r[1] * v[1] + r[2] * v[2], r[3] * v[0] + r[4] * v[1] + r[5] * v[2],
-            r[6] * v[0] + r[7] * v[1] + r[8] * v[2])
+    return (M[0] * v[0] + M[1] * v[1] + M[2] * v[2], M[3] * v[0] + M[4] * v[1] + M[5] * v[2],
+            M[6] * v[0] + M[7] * v[1] + M[8] * v[2])
+
+
+def change_frame(a, b, p, d):
+    """A ray (point, direction) given in frame a, expressed in frame b."""
+    M, c = _transition(a, b)
+    q = _apply(M, p)
+    return (q[0] + c[0], q[1] + c[1], q[2] + c[2]), _apply(M, d)
+
+
+def to_lens(frame, p, d=None):
+    """Lens-frame point (and direction) of a ray given in `frame`."""
+    q, e = change_frame(frame, LENS, p, p if d is None else d)
+    return q if d is None else (q, e)
+
+
+def _rot(s, v):
+    return _apply(s.R, v)
 
 
 def _intersect(s: _Surf, p, d, ops):
@@ -161,10 +193,10 @@ def _refract(d, N, eta: float, ops):
     return tuple(o * inv for o in out), kk >= 0.0
 
 
-def step(s: _Surf, p, d, valid, anchor, ops, reverse: bool, why=None):
-    """Meet surface s and refract: p is relative to `anchor` before, to s.T after (lens axes).
-    `why` (numpy only) collects per-ray reasons."""
-    pl, dl = _to_local(s, p, d, anchor)
+def step(s: _Surf, p, d, valid, frame, ops, reverse: bool, why=None):
+    """Meet surface s and refract. The ray comes in `frame` (the last surface met, or LENS) and
+    leaves in the frame of s. `why` (numpy only) collects per-ray reasons."""
+    pl, dl = change_frame(frame, s, p, d)
     t, hit = _intersect(s, pl, dl, ops)
     x, y, z = (pl[i] + t * dl[i] for i in range(3))
     ok = hit
@@ -176,14 +208,12 @@ def step(s: _Surf, p, d, valid, anchor, ops, reverse: bool, why=None):
     eta = s.n_after / s.n_before if reverse else s.n_before / s.n_after
     dn, no_tir = _refract(dl, N, eta, ops)
     ok = ok & no_tir
-    pg, dg = _rot(s, (x, y, z)), _rot(s, dn)
     if why is not None:
         why.append((s.row, valid & ~hit, valid & hit & ~np.asarray(inside), valid & hit & ~np.asarray(no_tir)))
     new_valid = valid & ok
-    # a lost ray keeps its last finite values (moved to the new anchor)
-    shift = tuple(anchor[i] - s.T[i] for i in range(3))
-    p = tuple(ops.where(new_valid, pg[i], p[i] + shift[i]) for i in range(3))
-    d = tuple(ops.where(new_valid, dg[i], d[i]) for i in range(3))
+    # a lost ray keeps its last finite values (the incoming ray, in the new frame)
+    p = (ops.where(new_valid, x, pl[0]), ops.where(new_valid, y, pl[1]), ops.where(new_valid, z, pl[2]))
+    d = tuple(ops.where(new_valid, dn[i], dl[i]) for i in range(3))
     return p, d, new_valid
 
 
@@ -209,44 +239,45 @@ class System:
 
     # --- chief rays from the stop centre ----------------------------------------------------
     def stop_ray(self, wx, wy, ops=NUMPY):
-        """Direction (lens axes) of the ray leaving the stop centre with stop-frame transverse
-        direction (wx, wy) toward the image; its origin is the stop centre, i.e. 0 relative to
-        the stop's T."""
+        """The ray leaving the stop centre with stop-frame direction (wx, wy, sqrt(1 - wx^2 -
+        wy^2)) toward the image, in the stop's frame: (origin, direction, valid)."""
         wz = ops.sqrt(ops.maximum(1.0 - wx * wx - wy * wy, 0.0))
         zero = wx * 0.0
-        return (zero, zero, zero), _rot(self.stop_surf, (wx, wy, wz)), (wx * wx + wy * wy) < 1.0
+        return (zero, zero, zero), (wx, wy, wz), (wx * wx + wy * wy) < 1.0
 
     def to_sensor(self, wx, wy, ops=NUMPY, why=None):
         """Sensor-frame point (xs, ys) where the stop ray lands, and validity."""
         p, d, valid = self.stop_ray(wx, wy, ops)
-        anchor = self.stop_surf.T
+        frame = self.stop_surf
         for s in self.surfs[self.stop + 1:] + [self.sensor]:
-            p, d, valid = step(s, p, d, valid, anchor, ops, False, why)
-            anchor = s.T
-        (xs, ys, _), _ = _to_local(self.sensor, p, d, anchor)
-        return xs, ys, valid
+            p, d, valid = step(s, p, d, valid, frame, ops, False, why)
+            frame = s
+        return p[0], p[1], valid
 
-    def to_object(self, wx, wy, ops=NUMPY, why=None, relative=False):
+    def to_object(self, wx, wy, ops=NUMPY, why=None, local=False):
         """Object-space chief ray: its point on row 1 and unit direction out into the scene, lens
-        frame (relative=True: the point relative to row 1's T, which is returned too)."""
+        frame (local=True: in row 1's frame, returned too)."""
         p, d, valid = self.stop_ray(wx, wy, ops)
         d = (-d[0], -d[1], -d[2])
-        anchor = self.stop_surf.T
+        frame = self.stop_surf
         for s in reversed(self.surfs[:self.stop]):
-            p, d, valid = step(s, p, d, valid, anchor, ops, True, why)
-            anchor = s.T
-        if relative:
-            return p, d, valid, anchor
-        return tuple(p[i] + anchor[i] for i in range(3)), d, valid
+            p, d, valid = step(s, p, d, valid, frame, ops, True, why)
+            frame = s
+        if local:
+            return p, d, valid, frame
+        p, d = to_lens(frame, p, d)
+        return p, d, valid
 
     def to_camera(self, p, d):
         """Lens frame -> camera frame (SPEC 3.1): x = X, y = -Y, z = z_pupil - Z (a rotation by pi about x)."""
         return (p[0], -p[1], self.z_pupil - p[2]), (d[0], -d[1], -d[2])
 
     def object_ray_camera(self, wx, wy, ops=NUMPY):
-        """to_object in the camera frame, the origin offset taken in double precision."""
-        p, d, valid, a = self.to_object(wx, wy, ops, relative=True)
-        return (p[0] + a[0], -p[1] - a[1], (self.z_pupil - a[2]) - p[2]), (d[0], -d[1], -d[2]), valid
+        """to_object in the camera frame, the frame offsets taken in double precision."""
+        p, d, valid, frame = self.to_object(wx, wy, ops, local=True)
+        cam = Frame((1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0), (0.0, 0.0, self.z_pupil))   # x_lens = R x_cam + T
+        p, d = change_frame(frame, cam, p, d)
+        return p, d, valid
 
 
 # --- diagnostics -------------------------------------------------------------------------------
@@ -297,4 +328,4 @@ def lost_reason(sysm: System, wx, wy, backward: bool) -> str:
     return _first_failure(why)
 
 
-__all__ = ["System", "step", "chief_ray_report", "LensFileError"]
+__all__ = ["System", "Frame", "LENS", "step", "change_frame", "to_lens", "chief_ray_report", "LensFileError"]

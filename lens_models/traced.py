@@ -44,7 +44,7 @@ TABLE_KEYS = {"prescription", "prescription_sha256", "pixel_pitch_mm", "image_pl
 _TABLE_NODES = 1025            # rho nodes of the chief-ray table (measured error: see tests/test_traced.py)
 _SCAN = 4001                   # w scan of the meridional chief rays when a lens is built
 _ITER_NUMPY = 10               # full-trace fixed-point steps in double (converges to ~1e-15 mm)
-_ITER_JIT = 3                  # in the Dr.Jit kernel (float32 reaches its floor, ~1e-3 px, in 2)
+_ITER_JIT = 2                  # in the Dr.Jit kernel (float32: 1e-3 px after one step, its floor after two)
 _PROJECT_NEWTON = 8
 
 
@@ -290,7 +290,9 @@ class TracedModel(LensModel):
             ex, ey = self._w_guess(hx, hy, ops)
             wx, wy = wx + gx - ex, wy + gy - ey
             res2 = (hx - xs) * (hx - xs) + (hy - ys) * (hy - ys)
-        tol = (1e-9 if ops.eps < 1e-10 else 2e-3) * p      # px -> mm; float32: its floor is 1e-3 px (measured)
+        # the residual before the last step, which contracts it ~1e4 times (the perturbation's
+        # rate, measured); float32: 1e-3 px after one step, its floor (~6e-5 px) after two
+        tol = (1e-9 if ops.eps < 1e-10 else 2e-2) * p      # px -> mm
         conv = ok & (res2 <= tol * tol)
         o, d, ok_o = sysm.object_ray_camera(wx, wy, ops)
         # origin: the point of the line nearest to the nominal pupil point of this pixel's radius

@@ -22,7 +22,7 @@ from lens_models import prescription as P
 from lens_models import tolerance
 from lens_models.ops import NUMPY, DrJitOps
 from lens_models.prescription import frames
-from lens_models.trace import System, step
+from lens_models.trace import LENS, System, step, to_lens
 from lens_models.traced import TracedModel, _meridional
 
 from conftest import SHARED
@@ -173,11 +173,12 @@ def test_focus_distance_sets_the_image_plane_where_a_real_axial_ray_focuses(pres
     a = 1e-6
     sysm = System(presc, m.shift)
     p, d, v = (np.zeros(1), np.zeros(1), np.full(1, z_obj)), (np.full(1, math.sin(a)), np.zeros(1), np.full(1, math.cos(a))), np.ones(1, bool)
-    anchor = (0.0, 0.0, 0.0)
+    frame = LENS
     for s in sysm.surfs:
-        p, d, v = step(s, p, d, v, anchor, NUMPY, False)
-        anchor = s.T
-    z_cross = anchor[2] + p[2][0] - p[0][0] * d[2][0] / d[0][0]
+        p, d, v = step(s, p, d, v, frame, NUMPY, False)
+        frame = s
+    p, d = to_lens(frame, p, d)
+    z_cross = p[2][0] - p[0][0] * d[2][0] / d[0][0]
     assert v.all() and z_cross == pytest.approx(sysm.image_z, abs=1e-6)
 
 
@@ -376,12 +377,13 @@ def _oracle(m, wx, wy):
     assert ok.all()
     start = tuple(p1[i] + 500.0 * d1[i] for i in range(3))
     din = tuple(-d1[i] for i in range(3))
-    p, d, v, anchor, mine = start, din, np.ones(wx.size, bool), (0.0, 0.0, 0.0), []
+    p, d, v, frame, mine = start, din, np.ones(wx.size, bool), LENS, []
     for s in sysm.surfs + [sysm.sensor]:
-        p, d, v = step(s, p, d, v, anchor, NUMPY, False)
-        anchor = s.T
-        mine.append(np.stack([p[i] + anchor[i] for i in range(3)], -1))
+        p, d, v = step(s, p, d, v, frame, NUMPY, False)
+        frame = s
+        mine.append(np.stack(to_lens(s, p), -1))
     assert v.all()
+    p, d = to_lens(frame, p, d)
     op = optiland_optic(sysm)
     rays = RealRays(*start, *din, np.ones(wx.size), np.full(wx.size, 0.5876))
     with warnings.catch_warnings():
