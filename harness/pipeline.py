@@ -81,6 +81,8 @@ class StudyConfig:
     def validate(self):
         if self.corners not in CORNER_SOURCES:
             raise ConfigError(f"corners = {self.corners!r}: expected one of {', '.join(CORNER_SOURCES)}")
+        from calib import calibration_models
+
         known = calibration_models()
         bad = [m for m in self.models if m not in known]
         if bad or not self.models:
@@ -120,13 +122,6 @@ def load_config(path) -> StudyConfig:
     if "models" in d:
         d["models"] = tuple(d["models"])
     return StudyConfig(**d).validate()
-
-
-def calibration_models() -> tuple:
-    """The model names calib.calibrate fits (a study's `models`)."""
-    import calib
-
-    return tuple(calib.MODELS)
 
 
 # --- the truth lens and the scene of a study ------------------------------------------------
@@ -264,9 +259,9 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     write_table(fit_corners, out / "corners_fit.csv")
     train, held = split_held_out(fit_corners, cfg.held_out_every)
 
-    from calib.pipelines import DEFAULT_ORDER     # the models that take a polynomial order
+    from calib.fit import pipeline      # (fit, default order): a model with a default order takes one
 
-    order = {m: (cfg.central_order if m in DEFAULT_ORDER else None) for m in cfg.models}
+    order = {m: (cfg.central_order if pipeline(m)[1] is not None else None) for m in cfg.models}
 
     def fit(model, corners):
         return calib.calibrate(corners, model, lens.image_size, order=order[model], **cfg.calib.get(model, {}))
