@@ -65,7 +65,7 @@ def cell_geometry(truth, report):
     lines deg) of the visible true corners in that bin, from the true grid (subpix.grid_axes)."""
     import numpy as np
 
-    from harness import subpix
+    from harness.detect import subpix
     z, h, ang = [], [], []
     for _, t in truth.groupby("pose"):
         t = t.sort_values("corner")
@@ -87,7 +87,7 @@ def cell_geometry(truth, report):
 def accuracy(size: int, out_dir: Path, boards: int = 8, seed: int | None = None) -> str:
     """Per-bin table (markdown) of blind and seeded detection against truth; CSV + PNG in out_dir."""
     from harness.dataset import load_dataset
-    from harness.detect_report import write_zenith_report, zenith_report
+    from harness.detect.report import write_zenith_report, zenith_report
     from harness.render import render_dataset
     from scenes.scene import load_scene
 
@@ -141,12 +141,12 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
 
     ds = load_dataset(render_dataset(None, load_scene(bench_scene(size, poses)), out_dir / f"data_{size}",
                                      progress=False))
-    board = D._scene_board(ds.scene)
+    board = D.scene_board(ds.scene)
     ours, sb, found_ours, found_sb = [], [], 0, 0
     for i, path in enumerate(ds.image_paths):
         img = D.read_image(path)
         img8 = D.to_uint8(img)
-        t_sb, ok_sb = _median_time(lambda: cv2.findChessboardCornersSB(img8, (board.nx, board.ny), flags=SB_ONLY_FLAGS)[0], reps)
+        t_sb, ok_sb = _median_time(lambda: cv2.findChessboardCornersSB(img8, board.inner, flags=SB_ONLY_FLAGS)[0], reps)
         t_ours, res = _median_time(lambda: D.detect_blind(img, board), reps)
         sb.append(t_sb)
         ours.append(t_ours)

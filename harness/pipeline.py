@@ -341,7 +341,7 @@ def fit_rejecting_outliers(fit, corners, k_sigma: float, max_rounds: int = 6, mi
 
 def detector_figures(corners, truth, out_dir) -> dict:
     """Detected minus truth for one detection run: the per-zenith report and headline numbers."""
-    from harness.detect_report import write_zenith_report, zenith_report
+    from harness.detect.report import write_zenith_report, zenith_report
 
     zr = zenith_report(corners, truth)
     write_zenith_report(zr, out_dir)

@@ -4,7 +4,7 @@ The rendered check uses harness.render on a scene of this file: pancam_like at 1
 (image_scale 0.5), 16 spp, 8 boards whose centres lie within 115 degrees, every board wholly
 inside the image circle (asserted; boards cut by its rim: the 32-board scene below), corners to
 about 124 degrees. What holds today is asserted hard; the issue's RMS target to 120 degrees is
-reached with the edge-model refinement (harness.subpix); its ratio target (no bin above 1.5x the
+reached with the edge-model refinement (harness.detect.subpix); its ratio target (no bin above 1.5x the
 near-axis bin) is not, and is an xfail(strict) test, so it turns red the day it passes: 1.58x at
 1024 px and 1.68x at 2048 px on this 8-board scene, 2.50x and 2.56x on 32 boards (`python -m
 benchmarks.bench_detect --accuracy --boards 32 --seed 11`), where the near-axis bin is better
@@ -26,7 +26,7 @@ import pytest
 
 from harness import detect as D
 from benchmarks.bench_detect import accuracy_scene
-from harness.detect_report import matched, zenith_report
+from harness.detect.report import matched, zenith_report
 
 REAL_SETS = {  # prefix: (inner corners counted from the images, images, required detections)
     "Fisheye1_": ((8, 6), 15, 12),
@@ -98,7 +98,7 @@ def test_asymmetric_real_board_ids_do_not_depend_on_image_rotation(real):
     paths, corners, report = real["Fisheye190deg"]
     pose = int(report[report["ok"]]["pose"].iloc[0])
     img = D.read_image(paths[pose])
-    res = D.detect_blind(np.ascontiguousarray(img[::-1, ::-1]), D.Board(7, 6, 30.0))
+    res = D.detect_blind(np.ascontiguousarray(img[::-1, ::-1]), D.board_from_inner((7, 6), 30.0))
     assert res.ok, res.reason
     h, w = img.shape
     back = np.stack([w - 1 - res.uv[:, 0], h - 1 - res.uv[:, 1]], -1)
@@ -111,7 +111,7 @@ def test_mirrored_image_keeps_handedness(real):
     has the board's handedness (it mirrors i), never a left-handed labelling."""
     paths, _, _ = real["Fisheye190deg"]
     img = np.ascontiguousarray(D.read_image(paths[0])[:, ::-1])
-    res = D.detect_blind(img, D.Board(7, 6, 30.0))
+    res = D.detect_blind(img, D.board_from_inner((7, 6), 30.0))
     assert res.ok, res.reason
     assert np.all(D.grid_handedness(res.uv.reshape(6, 7, 2)) == D.HANDEDNESS)
 
@@ -256,7 +256,7 @@ def test_errors_match_the_reported_uncertainty_in_every_bin(rendered):
     20 corners to 120 degrees (measured 0.87-1.27). So the growth of the error with zenith is the
     images' (less information per corner where the lens compresses the board), not a bias of the
     detector that grows there (cornerSubPix alone keeps 0.1-0.3 px errors on acute outer corners even
-    at 256 spp: a bias, see harness/subpix.py)."""
+    at 256 spp: a bias, see harness/detect/subpix.py)."""
     ds, blind, _, _ = rendered
     zr = zenith_report(blind, ds.truth)
     sel = zr[(zr["zenith_hi"] <= 120) & (zr["visible"] >= 20)]
@@ -304,12 +304,12 @@ def test_finders_do_not_depend_on_the_images_searched_before(many_boards):
     """OpenCV's findChessboardCornersSB keeps state between calls in one process (measured with
     opencv 5.1: image 19 of this scene, a fully visible board at 85-134 degrees, is missed when
     images 0-18 were searched before it in the same process and found when searched alone). With the
-    finders run in a fresh process per image (harness.finder_server) the result is the same either
+    finders run in a fresh process per image (harness.detect.finder_server) the result is the same either
     way, and the board is found."""
-    from harness import finder_server
+    from harness.detect import finder_server
 
     ds = many_boards
-    board = D._scene_board(ds.scene)
+    board = D.scene_board(ds.scene)
     paths = list(ds.image_paths)
     for p in paths[:19]:
         D.find_grid(D.to_uint8(D.read_image(p)), board)
@@ -321,7 +321,7 @@ def test_finders_do_not_depend_on_the_images_searched_before(many_boards):
 
 
 def _blind_one(ds, pose):
-    board = D._scene_board(ds.scene)
+    board = D.scene_board(ds.scene)
     return D.detect_blind(D.read_image(ds.image_paths[pose]), board, D.image_circle_mask(ds.lens))
 
 

@@ -157,7 +157,7 @@ def refine_from_truth(img, truth_pose, board, lens, rng):
     vis = truth_pose["visible"].to_numpy() == 1
     seed = np.where(vis[:, None], uv, np.nan)
     start = seed + rng.uniform(-0.5, 0.5, uv.shape)
-    res = D.detect_seeded(img, D.Board(nx, ny, board.square_mm), seed, start,
+    res = D.detect_seeded(img, D.board_from_inner((nx, ny), board.square_mm), seed, start,
                           valid=D.image_circle_mask(lens))
     return res.uv[vis]
 
@@ -173,7 +173,7 @@ def test_corner_geometry_matches_truth_in_every_zenith_bin(tmp_path, rng):
 
     Measured (1024 px, this scene and seed): 100% in every bin. Plain cornerSubPix reaches only
     0.77-0.85 in the bins beyond 100 deg, from its bias on acute, curved corners (it kept the same
-    errors at 256 spp); the edge model of harness.subpix removes it. Pixels outside the image
+    errors at 256 spp); the edge model of harness.detect.subpix removes it. Pixels outside the image
     circle are left out of the fit (detect.image_circle_mask); only corners within RIM_PX of the
     circle's edge are not judged (under 2% of them): there the rim cuts the junction itself, the
     edge model does not fit and the corner is dropped.

@@ -1,4 +1,4 @@
-"""harness.subpix: the edge-model corner fit against analytic truth (no renderer needed).
+"""harness.detect.subpix: the edge-model corner fit against analytic truth (no renderer needed).
 
 Test images are drawn exactly: each pixel is the area average (8 x 8 sub-samples) of a binary
 X junction whose two lines are circles through the corner (curved like a board's lines seen by
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from harness import subpix as S
+from harness.detect import subpix as S
 
 
 def draw_junction(c, phi1, phi2, k1, k2, size=41, bloom=0.0, ss=8):

@@ -1,4 +1,4 @@
-"""Run detect's board finders in a fresh process per image, so that one image's result does not
+"""Run the board finders (finders.search) in a fresh process per image, so that one image's result does not
 depend on the images searched before it.
 
 OpenCV's findChessboardCornersSB keeps state between calls inside a process: measured on a render
@@ -7,7 +7,7 @@ searched alone or after fewer (with one thread and OpenCL off alike). A server p
 OpenCV and searches nothing itself; for each request it forks a child that runs the finders,
 writes the result back and exits, so every search starts from the same clean state.
 
-The server is started on first use (`python -m harness.finder_server`, talking over its stdin and
+The server is started on first use (`python -m harness.detect.finder_server`, talking over its stdin and
 stdout), one per process, and stopped at exit. Messages are pickles with an 8-byte length.
 """
 from __future__ import annotations
@@ -54,16 +54,16 @@ def _stop() -> None:
 def _server():
     global _SERVER
     if _SERVER is None or _SERVER.poll() is not None:
-        root = str(Path(__file__).resolve().parents[1])
+        root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
-        _SERVER = subprocess.Popen([sys.executable, "-m", "harness.finder_server"], stdin=subprocess.PIPE,
+        _SERVER = subprocess.Popen([sys.executable, "-m", "harness.detect.finder_server"], stdin=subprocess.PIPE,
                                    stdout=subprocess.PIPE, env=env, cwd=root)
         atexit.register(_stop)
     return _SERVER
 
 
 def find(img8, board, valid=None):
-    """detect._find_grid(img8, board, valid=valid) run in a fresh child of the server: (grid or None, name)."""
+    """finders.search(img8, board, valid=valid) run in a fresh child of the server: (grid or None, name)."""
     srv = _server()
     try:
         _send(srv.stdin, (img8, board, valid))
@@ -77,7 +77,7 @@ def find(img8, board, valid=None):
 
 
 def serve(inp, out) -> None:
-    from harness import detect                      # imports OpenCV; searches nothing here
+    from harness.detect.finders import search       # imports OpenCV; searches nothing here
     while True:
         try:
             request = _recv(inp)
@@ -88,7 +88,7 @@ def serve(inp, out) -> None:
             try:
                 try:
                     img8, board, valid = request
-                    reply = ("ok", detect._find_grid(img8, board, valid=valid))
+                    reply = ("ok", search(img8, board, valid=valid))
                 except Exception as exc:            # noqa: BLE001 - reported to the caller
                     reply = ("error", f"{type(exc).__name__}: {exc}")
                 _send(out, reply)

@@ -1,0 +1,87 @@
+"""Detection of many images: a folder of images (blind) or a rendered data set (SPEC 5, blind or
+seeded), as (corners table, per-image report)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .blind import detect_blind
+from .images import DetectError, ImageError, board_from_inner, read_image
+from .region import image_circle_mask
+from .result import empty_result
+from .seeded import SEEDED_MAX_MOVE, detect_seeded, seed_positions
+from .tables import result_tables
+
+
+def _progress(i, n, path, res, quiet):
+    if not quiet:
+        state = f"{res.n_corners} corners" if res.ok else res.reason
+        print(f"detect [{i + 1}/{n}] {Path(path).name}: {state}", file=sys.stderr, flush=True)
+
+
+def run_images(paths, board, per_image, quiet):
+    """per_image(i, img) -> ImageResult for every image (an image that cannot be read gets its
+    reason); (corners, report) with pose = index of the image in paths."""
+    results = []
+    for i, path in enumerate(paths):
+        try:
+            res = per_image(i, read_image(path))
+        except ImageError as exc:
+            res = empty_result(board, str(exc))
+        results.append(res)
+        _progress(i, len(paths), path, res, quiet)
+    return result_tables(board, results, paths)
+
+
+def detect_images(paths, inner, square_mm, mode="blind", quiet=True):
+    """Blind detection on any images: (corners_df, report_df); pose = index of the image in paths."""
+    if mode != "blind":
+        raise DetectError(f"images without truth can only be detected blind, not {mode!r}")
+    board = board_from_inner(inner, square_mm)
+    paths = [Path(p) for p in paths]
+    return run_images(paths, board, lambda i, img: detect_blind(img, board), quiet)
+
+
+def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=True):
+    """Detect every image of a rendered data set (SPEC 5): (corners_df, report_df), pose ids of the set.
+
+    seeded: start from the truth plus an offset of seed_offset_px in a random direction (seeded,
+    deterministic), refine; corners that are not visible in the truth are not refined, corners that
+    end farther than 3 x seed_offset_px + 0.5 px from their start are dropped (run off).
+    Both modes leave the pixels outside the lens's image circle (image_circle_mask) out of the
+    subpixel fit: they are not image. That is camera knowledge, not knowledge of the corners."""
+    if mode not in ("blind", "seeded"):
+        raise DetectError(f"mode must be blind or seeded, not {mode!r}")
+    ds = load_dataset(directory)
+    board = scene_board(ds.scene)
+    valid = image_circle_mask(ds.lens)
+    paths = list(ds.image_paths)
+    poses = [int(k) for k in ds.poses["pose"]]
+    if mode == "blind":
+        per_image = lambda i, img: detect_blind(img, board, valid)  # noqa: E731
+    else:
+        seeds = seed_positions(ds.truth, board, poses, seed_offset_px, seed)
+        max_move = SEEDED_MAX_MOVE * seed_offset_px + 0.5
+        per_image = lambda i, img: detect_seeded(img, board, *seeds[i], max_move=max_move, valid=valid)  # noqa: E731
+    corners, report = run_images(paths, board, per_image, quiet)
+    index = np.asarray(poses)
+    corners["pose"] = index[corners["pose"].to_numpy(dtype=int)]
+    report["pose"] = index[report["pose"].to_numpy(dtype=int)]
+    return corners, report
+
+
+def load_dataset(directory):
+    """harness.dataset.load_dataset, DetectError for a folder that does not exist."""
+    from harness.dataset import load_dataset as load
+
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise DetectError(f"{directory}: no such folder")
+    return load(directory)
+
+
+def scene_board(scene):
+    """The board of a scene, checked as a board given on the command line is."""
+    return board_from_inner(scene.board.inner, scene.board.square_mm)

@@ -1,0 +1,83 @@
+"""Blind detection of one image: find the board with no knowledge of the truth.
+
+OpenCV's findChessboardCornersSB first (exhaustive + accuracy), then fallbacks where it fails
+(2x upsampling for small squares, local contrast normalisation, the classic
+findChessboardCorners, the grow finder: see finders.FINDERS). The grid is then given the board's
+ids (orient), checked, and refined to subpixel (refine). A corner the edge model fails on, or
+fits with a sigma_px above refine.SIGMA_OUTLIER x its image's median (a square cut by the paper's
+edge, glare), is dropped, and the image's report says how many.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from scenes.board import Board
+
+from .finders import FINDERS, search
+from .grid import check_rows, grid_handedness, place_missing
+from .images import ImageError, to_uint8
+from .orient import HANDEDNESS, orient_grid
+from .refine import EDGE_SCORE, SIGMA_OUTLIER, is_x_junction, refine_grid, repair_edge_points, uncertain
+from .region import outside_image
+from .result import ImageResult, empty_result
+
+ISOLATE = True              # search each image in a fresh process (finder_server): see find_grid
+
+
+def find_grid(img8: np.ndarray, board: Board, finders=FINDERS, valid=None):
+    """First finder that returns the full nx x ny grid: (grid (ny, nx, 2), name) or (None, tried).
+    The grow finder may return the board's whole span with corners missing (NaN); valid: optional
+    mask of the valid pixels (the grow finder ignores saddle points at its rim).
+
+    OpenCV's finders are not history-free: the same image can be found or missed depending on
+    which images the process searched before (measured: a render missed by findChessboardCornersSB
+    after 19 other images, found when searched alone or after fewer; the same with one thread and
+    OpenCL off). So each image is searched in a process of its own, forked from a server process
+    that has searched nothing (finder_server; ISOLATE): the same image gives the same result
+    whatever came before it."""
+    if ISOLATE and finders is FINDERS:
+        from .finder_server import find
+        return find(img8, board, valid)
+    return search(img8, board, finders, valid)
+
+
+def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
+    """Find, orient, check and refine the whole board with no prior knowledge of the corners
+    (valid: optional (H, W) mask of the pixels that are image, for the finders and the subpixel fit)."""
+    nx, ny = board.inner
+    grid, name = find_grid(to_uint8(img), board, valid=valid)
+    if grid is None:
+        return empty_result(board, f"no board of {nx} x {ny} inner corners found (tried {name})")
+    try:
+        grid, note = orient_grid(img, place_missing(grid), board)
+        absent = outside_image(grid, img.shape, valid)
+        check_rows(grid)
+    except ImageError as exc:
+        return empty_result(board, str(exc), name)
+    uv, sigma, fitted = refine_grid(img, np.where(absent[..., None], np.nan, grid), valid)
+    uv, sigma, fitted = repair_edge_points(img, uv.reshape(grid.shape), sigma, fitted, valid)
+    try:                                   # the refined grid must still be a clean board
+        refined = np.where(absent[..., None], grid, uv.reshape(grid.shape))
+        if not np.all(grid_handedness(refined) == HANDEDNESS):
+            raise ImageError("subpixel refinement folded the grid: ambiguous detection")
+        check_rows(refined)
+        bad = np.nonzero(~is_x_junction(img, refined, EDGE_SCORE).ravel() & ~absent.ravel())[0]
+        if len(bad):
+            raise ImageError(f"{len(bad)} refined corners lie on a straight edge, not a corner (first: id "
+                             f"{bad[0]}): partial or ambiguous detection")
+    except ImageError as exc:
+        return empty_result(board, str(exc), name)
+    notes = [] if note == "parity" else [note]
+    if absent.any():
+        notes.append(f"{int(absent.sum())} corners outside the image (circle): the board is cut by its edge")
+    unfit = ~fitted & ~absent.ravel()
+    uv[~fitted], sigma[~fitted] = np.nan, np.nan
+    if unfit.any():                        # not a clean X junction (cut square, glare): no position to trust
+        notes.append(f"{int(unfit.sum())} corners dropped: the edge model did not fit them")
+    wild = uncertain(sigma)
+    if wild.any():
+        uv[wild], sigma[wild] = np.nan, np.nan
+        notes.append(f"{int(wild.sum())} corners dropped: uncertainty above {SIGMA_OUTLIER:g}x the image's median")
+    if not fitted.any():
+        return empty_result(board, "no corner could be fitted by the edge model", name)
+    return ImageResult(uv, sigma, f"{name}+subpix", "", "; ".join(notes))

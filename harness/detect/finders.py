@@ -1,0 +1,87 @@
+"""Board finders: each takes the 8-bit image, the board and the valid-pixel mask (or None) and
+returns a Found; `search` tries them in order until one finds the whole grid.
+
+    finder(img8: (H, W) uint8, board: scenes.board.Board, valid: (H, W) bool | None) -> Found
+
+Found.corners are in OpenCV's order (rows of nx corners, row by row), NaN where the finder saw
+the board's span but not the corner (the grow finder on a board cut by the image circle); None
+when it found no board, with Found.reason saying what it saw instead, if anything worth saying.
+A new finder is a function of that signature and an entry (name, preprocessing, finder) in
+FINDERS, tried in order: cheap and exact first, last resorts last.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .grow import grow_grid
+
+SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
+CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+
+
+@dataclass
+class Found:
+    corners: np.ndarray | None      # (nx * ny, 2), see the module docstring; None: no board
+    reason: str = ""                # what the finder found instead, for the image's report
+
+
+def sb(img8, board, valid=None) -> Found:
+    """cv2.findChessboardCornersSB (exhaustive, accuracy): the first choice."""
+    ok, c = cv2.findChessboardCornersSB(img8, board.inner, flags=SB_FLAGS)
+    return Found(c.reshape(-1, 2).astype(np.float64) if ok else None)
+
+
+def classic(img8, board, valid=None) -> Found:
+    """cv2.findChessboardCorners (adaptive threshold): finds some boards SB does not."""
+    ok, c = cv2.findChessboardCorners(img8, board.inner, flags=CLASSIC_FLAGS)
+    return Found(c.reshape(-1, 2).astype(np.float64) if ok else None)
+
+
+def grow_finder(img8, board, valid=None) -> Found:
+    """grow.grow_grid: saddle points linked along board edges (strongly curved, sheared HH boards)."""
+    corners, reason = grow_grid(img8, board.inner, valid)
+    return Found(corners, reason)
+
+
+def clahe(img8):
+    """Local contrast normalisation (a preprocessing step)."""
+    return cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(img8)
+
+
+def upsampled(finder, factor=2):
+    """The finder on the image enlarged `factor` times (small squares), corners mapped back."""
+    def run(img8, board, valid=None) -> Found:
+        big = cv2.resize(img8, None, fx=factor, fy=factor, interpolation=cv2.INTER_CUBIC)
+        found = finder(big, board, None)
+        if found.corners is not None:
+            found.corners = (found.corners + 0.5) / factor - 0.5  # pixel centres at integers
+        return found
+    return run
+
+
+# (name, preprocessing, finder): tried in order until one finds the whole grid
+FINDERS = (
+    ("sb", None, sb),
+    ("sb-clahe", clahe, sb),
+    ("sb-x2", None, upsampled(sb)),
+    ("classic", None, classic),
+    ("classic-x2", clahe, upsampled(classic)),
+    ("grow", None, grow_finder),
+)
+
+
+def search(img8: np.ndarray, board, finders=FINDERS, valid=None):
+    """First finder that returns the full nx x ny grid: (grid (ny, nx, 2), name), or (None, what was
+    tried and what the finders saw). In this process: see finder_server for the isolated search."""
+    nx, ny = board.inner
+    reasons = []
+    for name, pre, finder in finders:
+        found = finder(pre(img8) if pre else img8, board, valid)
+        if found.corners is not None and len(found.corners) == nx * ny:
+            return found.corners.reshape(ny, nx, 2), name
+        if found.reason:
+            reasons.append(found.reason)
+    return None, "+".join(n for n, _, _ in finders) + "".join(f"; {r}" for r in reasons)

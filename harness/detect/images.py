@@ -1,0 +1,67 @@
+"""Image input for the detector: reading one image, the 8-bit copy the board finders see, the
+folder of images, the board a user names on the command line, and the two errors of detection."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import HhcalError
+from scenes.board import Board
+
+IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
+
+
+class DetectError(HhcalError):
+    """Detection cannot run at all (bad folder, bad board description)."""
+
+
+class ImageError(Exception):
+    """One image cannot be used; the run goes on and the report gives the reason."""
+
+
+def board_from_inner(inner, square_mm) -> Board:
+    """The board of a folder of images, from its inner corners (nx, ny) and square size (mm)."""
+    nx, ny = (int(v) for v in inner)
+    if nx < 3 or ny < 3:
+        raise DetectError(f"a board needs at least 3 x 3 inner corners, got {nx} x {ny}")
+    square_mm = float(square_mm)
+    if not (square_mm > 0 and math.isfinite(square_mm)):
+        raise DetectError(f"square size must be positive, got {square_mm}")
+    return Board((nx + 1, ny + 1), square_mm)
+
+
+def image_paths(folder) -> list:
+    """The images of a folder (IMAGE_SUFFIXES), sorted by name; DetectError if there are none."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DetectError(f"{folder}: no such folder")
+    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise DetectError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    return paths
+
+
+def read_image(path) -> np.ndarray:
+    """float32 grey image in [0, 1] through harness.dataset.read_image; ImageError with a reason."""
+    from harness.dataset import read_image as dataset_read
+
+    try:
+        img = np.asarray(dataset_read(path), dtype=np.float32)
+    except Exception as exc:  # any reader failure is that image's reason, never the run's end
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ImageError(msg.replace(f"{path}: ", "")) from None
+    if img.ndim != 2 or min(img.shape) < 16:
+        raise ImageError(f"not a usable grey image (shape {img.shape})")
+    if not np.isfinite(img).all():
+        raise ImageError("image holds NaN or inf pixels")
+    return img
+
+
+def to_uint8(img: np.ndarray) -> np.ndarray:
+    """8-bit copy for the OpenCV board finders, stretched between robust dark and bright levels."""
+    lo, hi = np.percentile(img, [0.5, 99.5])
+    if hi - lo < 1e-6:
+        hi = lo + 1e-6
+    return np.clip((img - lo) * (255.0 / (hi - lo)) + 0.5, 0, 255).astype(np.uint8)
