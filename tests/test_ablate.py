@@ -9,6 +9,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -211,6 +215,109 @@ def _no_crash_cell(study, cell_dir):
     Path(cell_dir).mkdir(parents=True, exist_ok=True)
     (Path(cell_dir).parent / "crashed_once").write_text("")
     return toy_cell(study, cell_dir)
+
+
+# --- the sweep process and its surroundings: a killed parent, a closed stdout ----------------------
+
+def _pid_cell(study, cell_dir):
+    """A cell that records its worker's pid, then works far longer than the test waits."""
+    d = Path(cell_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "pid.tmp").write_text(str(os.getpid()))
+    os.replace(d / "pid.tmp", d / "pid")
+    time.sleep(120)
+    return toy_cell(study, cell_dir)
+
+
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (an exited child nobody reaped yet)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def _descendants(pid: int) -> set:
+    """Every process below pid (from /proc: children of children)."""
+    parent = {}
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                parent[int(p.name)] = int((p / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {c for c, pp in parent.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+# a sweep run in its own process, toy cells: `hhcal ablate` with the cell function swapped
+SWEEP_SCRIPT = """
+import sys
+sys.path[:0] = [{root!r}, {tests!r}]
+import harness.sweep.runner as runner, test_ablate
+runner.run_sweep.__kwdefaults__["cell_fn"] = getattr(test_ablate, {cell!r})
+from harness.cli import main
+sys.exit(main(["ablate", "--sweep", {sweep!r}, "--out", {out!r}, "--workers", {workers!r}]))
+"""
+
+
+def _sweep_process(tmp_path, cell: str, workers: int, **popen):
+    (tmp_path / "sweep.toml").write_text(TOY)
+    script = SWEEP_SCRIPT.format(root=str(ROOT), tests=str(ROOT / "tests"), cell=cell, workers=str(workers),
+                                 sweep=str(tmp_path / "sweep.toml"), out=str(tmp_path / "out"))
+    return subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path, **popen)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_killed_sweep_leaves_no_process_behind(tmp_path):
+    """SIGKILL to a two-worker sweep: its pool workers (and whatever else it started) end with it
+    instead of finishing the queued cells and idling forever."""
+    proc = _sweep_process(tmp_path, "_pid_cell", 2, stderr=subprocess.DEVNULL)
+    below = set()
+    try:
+        deadline = time.monotonic() + 120
+        while len(list((tmp_path / "out").glob("cells/*/pid"))) < 2:     # both workers inside a cell
+            assert proc.poll() is None and time.monotonic() < deadline, "the sweep did not start two cells"
+            time.sleep(0.1)
+        below = _descendants(proc.pid)
+        workers = {int(p.read_text()) for p in (tmp_path / "out").glob("cells/*/pid")}
+        assert len(workers) == 2 and workers <= below
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 10
+        while any(_alive(p) for p in below) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = sorted(p for p in below if _alive(p))
+        assert not left, f"processes left behind by the killed sweep: {left}"
+    finally:
+        for p in [proc.pid, *below]:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("closed", ["stdout", "stdout and stderr"])
+def test_closed_stdout_never_aborts_the_sweep(tmp_path, closed):
+    """`hhcal ablate ... | head -1`: the reader of stdout (and of stderr) gone before the first
+    line; every cell still runs, the tables are written and the exit status is 0."""
+    err = tmp_path / "stderr.txt"
+    with open(err, "w") as fh:
+        proc = _sweep_process(tmp_path, "toy_cell", 1, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE if "stderr" in closed else fh)
+        proc.stdout.close()
+        if proc.stderr is not None:
+            proc.stderr.close()
+        rc = proc.wait(timeout=120)
+    log = err.read_text()
+    assert rc == 0, log
+    assert "Traceback" not in log and "Error" not in log, log
+    if "stderr" not in closed:
+        assert "12/12 cells finished" in log
+    assert calls(tmp_path / "out") == 12 and len(pd.read_csv(tmp_path / "out" / "results.csv")) == 12
+    assert (tmp_path / "out" / "report.md").is_file()
 
 
 def test_results_table_is_tidy_and_timings_are_apart(tmp_path):

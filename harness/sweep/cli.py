@@ -8,7 +8,7 @@ from pathlib import Path
 from harness.sweep.cells import expand
 from harness.sweep.factors import SweepError
 from harness.sweep.results import clean_orphans, is_done
-from harness.sweep.runner import run_sweep
+from harness.sweep.runner import run_sweep, write_line
 from harness.sweep.spec import load_sweep
 
 # --- command line --------------------------------------------------------------------------------
@@ -34,18 +34,18 @@ def run(args) -> int:
     if args.dry_run:
         cells = expand(sweep)
         for c in cells:
-            print(f"{c.id}  {'done' if is_done(out / 'cells' / c.id) else 'todo'}  {c.label()}")
-        print(f"{len(cells)} cells")
+            write_line(f"{c.id}  {'done' if is_done(out / 'cells' / c.id) else 'todo'}  {c.label()}")
+        write_line(f"{len(cells)} cells")
         return 0
     if args.prune:
         for name in clean_orphans(sweep, out):
             shutil.rmtree(out / "cells" / name)
-            print(f"removed {out / 'cells' / name}", file=sys.stderr)
+            write_line(f"removed {out / 'cells' / name}", sys.stderr)
     info = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler, max_cells=args.max_cells,
                      quiet=args.quiet)
     for line in (info.get("report") or {}).get("headline", []):
-        print(line)
-    print(f"report: {out / 'report.md'}")
+        write_line(line)
+    write_line(f"report: {out / 'report.md'}")
     return 1 if info["failed"] else 0
 
 

@@ -5,6 +5,7 @@ import concurrent.futures as cf
 import json
 import multiprocessing
 import os
+import threading
 import time
 import traceback
 
@@ -12,6 +13,7 @@ from harness.sweep.cells import canonical_json, study_kwargs
 from harness.sweep.factors import SweepError
 
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+PARENT_CHECK_S = 0.25        # how often a pool worker checks that the sweep that started it is alive
 
 
 # --- running one cell -------------------------------------------------------------------------------
@@ -60,6 +62,18 @@ def _with_thread_env(fn):
                 os.environ[k] = v
 
 
+def _end_with_parent(parent: int) -> None:
+    """Pool worker initializer: a thread that ends this worker once the sweep process that started it
+    is gone (killed, even by SIGKILL: the worker is then re-parented), instead of running the cells
+    already queued and then waiting for work forever."""
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
+
+
 def run_local(tasks, cell_fn, workers: int, on_done):
     """tasks: [(cell, cell_dir)]; calls on_done(cell, outcome) as cells finish."""
     if workers <= 1:
@@ -67,7 +81,8 @@ def run_local(tasks, cell_fn, workers: int, on_done):
             on_done(cell, _execute(cell_fn, cell.study, str(d)))
         return
     def start():
-        return cf.ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context())
+        return cf.ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(),
+                                      initializer=_end_with_parent, initargs=(os.getpid(),))
     pool = _with_thread_env(start)
     try:
         futs = {pool.submit(_execute, cell_fn, cell.study, str(d)): cell for cell, d in tasks}

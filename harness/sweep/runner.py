@@ -16,6 +16,19 @@ from harness.sweep.spec import Sweep, load_sweep
 
 # --- the sweep run --------------------------------------------------------------------------------
 
+def write_line(text: str, stream=None) -> None:
+    """Print one line on stream (default stdout). A stream whose reader has gone (`| head -1`, a closed
+    terminal) is pointed at /dev/null from then on: what is printed never stops the work."""
+    stream = sys.stdout if stream is None else stream
+    try:
+        print(text, file=stream, flush=True)
+    except OSError:                       # BrokenPipeError, EIO
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+        except (OSError, ValueError):     # not a file descriptor (a test's capture): nothing to point
+            pass
+
+
 class Progress:
     """One line per finished cell on stderr: done / total, elapsed, ETA."""
 
@@ -25,7 +38,7 @@ class Progress:
 
     def say(self, msg: str):
         if self.enabled:
-            print(f"hhcal ablate: {msg}", file=sys.stderr, flush=True)
+            write_line(f"hhcal ablate: {msg}", sys.stderr)
 
     def step(self, cell: Cell, outcome):
         self.done += 1
