@@ -10,8 +10,8 @@ difference between fold fits and the difference their covariances predict, calib
 map of the difference over the image per alignment, and the plot against zenith. report
 calibrates the whole set and writes the real-set report (reports.realset): residuals, per-view
 residuals, the model-adequacy verdict, the uncertainty maps at 1 m and infinity (CSV + PNG),
-the cross-validation, and one image remapped to a panorama (the first image of the corners
-table's <stem>_images.csv when --image is not given).
+the cross-validation, and one image remapped to a panorama and to a perspective view of its
+board (the first image of the corners table's <stem>_images.csv when --image is not given).
 """
 from __future__ import annotations
 
@@ -124,22 +124,20 @@ def run(args) -> int:
 
 
 def _image_for(args):
+    """(image path, its pose in the corners table or None): --image, else the corners table's <stem>_images.csv."""
+    p = Path(args.corners)
+    listing = p.with_name(p.stem + "_images.csv")
+    t = pd.read_csv(listing) if listing.is_file() else pd.DataFrame(columns=["pose", "path"])
+    if not {"pose", "path"} <= set(t.columns):
+        t = pd.DataFrame(columns=["pose", "path"])
     if args.image:
         if not Path(args.image).is_file():
             raise HhcalError(f"--image {args.image}: no such file")
-        return args.image
-    p = Path(args.corners)
-    listing = p.with_name(p.stem + "_images.csv")
-    if not listing.is_file():
-        return None
-    t = pd.read_csv(listing)
-    if "path" not in t.columns:
-        return None
+        same = [int(r.pose) for r in t.itertuples() if Path(str(r.path)).resolve() == Path(args.image).resolve()]
+        return args.image, (same[0] if same else None)
     ok = t[t["ok"].astype(str).str.lower() == "true"] if "ok" in t.columns else t
-    for path in ok["path"]:
-        if Path(path).is_file():
-            return path
-    return None
+    found = [(int(r.pose), str(r.path)) for r in ok.itertuples() if Path(str(r.path)).is_file()]
+    return (found[0][1], found[0][0]) if found else (None, None)
 
 
 def run_report(args) -> int:
@@ -150,12 +148,13 @@ def run_report(args) -> int:
     opts = _options(args)
     _check_out(args)
     corners = read_corners(args.corners)
-    image = _image_for(args)
+    image, image_pose = _image_for(args)
     size = tuple(args.image_size)
     result = calib.calibrate(corners, args.model, size, **opts)
     cv = crossval(corners, args.model, size, folds=args.folds, seed=args.seed, bin_deg=args.bin_deg, **opts)
     command = "hhcal report " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
-    s = write_report(result, corners, args.out, crossval=cv, image=image, title=_title(args), command=command)
+    s = write_report(result, corners, args.out, crossval=cv, image=image, image_pose=image_pose, title=_title(args),
+                     command=command)
     if not args.quiet:
         print(f"{_title(args)}: rms {result.fit['rms_coord']:.4f} px per coordinate; {s['adequacy']['verdict']}")
         for lab, u in s["uncertainty"].items():

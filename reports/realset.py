@@ -351,7 +351,7 @@ def _table_md(df, cols, fmt="{:.3g}"):
     return "\n".join(lines)
 
 
-def write_report(result, corners, out_dir, crossval=None, image=None, title="", command="") -> dict:
+def write_report(result, corners, out_dir, crossval=None, image=None, image_pose=None, title="", command="") -> dict:
     """report.md, summary.json and every table and figure of the module docstring; returns the summary."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -369,9 +369,7 @@ def write_report(result, corners, out_dir, crossval=None, image=None, title="", 
         files += write_crossval(crossval, out, title)
         summary["crossval"] = {"folds": len(crossval.fits), "verdict": crossval_verdict(crossval.table)}
     if image is not None:
-        pv = per_view(result.residuals)
-        pose = int(pv.sort_values("zenith_max_deg").iloc[-1]["pose"])   # the view reaching farthest out
-        img_files, info = remapped_images(result, corners, image, out, pose)
+        img_files, info = remapped_images(result, corners, image, out, image_pose)
         files += img_files
         summary["images"] = info
     md = [f"# {title or 'Real-set report'}: {f['model']}", ""]
@@ -401,8 +399,9 @@ def write_report(result, corners, out_dir, crossval=None, image=None, title="", 
         md += ["", "![](crossval_vs_zenith.png)", ""]
     if image is not None:
         md += ["## Remapped image", "", f"{summary['images']['image']} through the fitted model: an equirectangular "
-               "panorama (longitude about the image's vertical axis) and a perspective view centred on the board that "
-               "reaches farthest out, where the board's lines must be straight.", ""]
+               "panorama (longitude about the image's vertical axis: lines parallel to it stay straight)"
+               + (" and a perspective view centred on its board, where every line of the board must be straight."
+                  if "pose" in summary["images"] else " (its board is not known: no perspective view)."), ""]
         if "straightness_px" in summary["images"]:
             md.append(f"Straightness of that board's rows and columns in the perspective view: "
                       f"{summary['images']['straightness_px']:.3g} px RMS from their best-fit lines.")

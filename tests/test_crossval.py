@@ -1,6 +1,7 @@
 """Cross-validation (calib.crossval, issue 18) on synthetic corners with known noise: fold fits of an
 exact model differ by what their covariances predict, a model that cannot fit differs by far more;
 the command writes its table and figures, and refuses bad arguments in one line."""
+import json
 import warnings
 
 import numpy as np
@@ -141,10 +142,17 @@ def test_report_command_writes_the_real_set_report(small_set, tmp_path, capsys):
     d, truth = small_set
     img = (np.random.default_rng(0).uniform(0, 255, (truth.image_size[1], truth.image_size[0], 3))).astype(np.uint8)
     cv2.imwrite(str(tmp_path / "view.png"), img)
+    corners = pd.read_csv(d / "corners.csv")
+    corners.to_csv(tmp_path / "set.csv", index=False)
+    pd.DataFrame({"pose": [3], "path": [str(tmp_path / "view.png")], "ok": [True]}).to_csv(tmp_path / "set_images.csv",
+                                                                                         index=False)
     out = tmp_path / "report"
-    rc, err = _hhcal(capsys, "report", d / "corners.csv", "--model", "ocam", "--image-size", *truth.image_size,
-                     "--image", tmp_path / "view.png", "--out", out, "--quiet")
+    rc, err = _hhcal(capsys, "report", tmp_path / "set.csv", "--model", "ocam", "--image-size", *truth.image_size,
+                     "--out", out, "--quiet")
     assert rc == 0, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["images"]["pose"] == 3 and np.isfinite(s["images"]["straightness_px"])
+    assert s["adequacy"]["detector_sigma_px"] is None        # a table without sigma_px: not judged
     for name in ("report.md", "summary.json", "crossval.csv", "uncertainty_1m.csv", "uncertainty_inf.csv",
                  "uncertainty_1m.png", "uncertainty_inf.png", "residuals_vs_zenith.png", "residuals_per_view.csv",
                  "panorama_equirectangular.png", "perspective_board.png"):
