@@ -18,6 +18,7 @@ from pathlib import Path
 
 from .api import calibrate
 from .checks import MODELS
+from .pupil import fit_limit, fit_limit_text
 from .result import _sidecars, write_result
 from .solver import LOSSES
 from common.outputs import check_output_files
@@ -57,6 +58,9 @@ def run(args) -> int:
     f = result.fit
     print(f"{args.model}: rms {f['rms_coord']:.4f} px per coordinate, {f['rms_point']:.4f} px per point, "
           f"{f['n_points']} corners, {f['iterations']} iterations, {f['seconds']:.2f} s -> {out}")
+    lim = fit_limit(result.residuals)      # the residual against the detector's own sigma_px (calib.pupil)
+    if lim is not None:
+        print(fit_limit_text(lim))
     if "verdict" in f:
         print(f["verdict"])
     sys.stdout.flush()

@@ -26,7 +26,15 @@ The verdict (verdict_record, and verdict for the calibrator's one line; PupilThr
 - "poorly_constrained": rejected, but std(c2) / |c2| > 0.25;
 - "central": not rejected, and the 3-sigma bound on the radial pupil shift at the edge of the
   field, 3 std(c2) t_edge^2, is <= 1 mm: the data would have shown a shift that large;
-- "not_constrained": not rejected, and that bound is above 1 mm: the data cannot tell.
+- "not_constrained": not rejected, and that bound is above 1 mm: the data cannot tell;
+- "model_limited" (before all of these): the fit does not reach the noise, so the nested test does
+  not apply. The rule (fit_limit): a fit whose residual RMS per coordinate is above 2x the
+  detector's own reported sigma_px (the median of the corners' sigma_px column, SPEC 6; no truth
+  needed) is model-limited. An F-test of nested models assumes the larger one fits to the noise;
+  past it the misfit dominates and the pupil terms may be absorbing it (a sheared board, a lens
+  the model cannot follow). Without a sigma_px column there is no such check.
+A rho_s that ended at a bound of its search (the calibrator's [fit] rho_s_at_bound) is said so in
+the verdict's text (search_bound_text).
 """
 from __future__ import annotations
 
@@ -34,13 +42,15 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import pandas as pd
 from scipy import stats
 
 PUPIL = ("b2", "c2")
 FIGURE_KEYS = ("c2", "std_c2", "b2", "std_b2", "rel_std_c2", "rho_s_px", "edge_rho_px", "r_o_edge_mm",
                "std_r_o_edge_mm", "z_o_edge_mm", "std_z_o_edge_mm")
 TEST_KEYS = ("test", "statistic", "p_value", "rms_no_pupil", "source")     # prefixed test_ in a verdict record
-VERDICTS = ("measured", "poorly_constrained", "central", "not_constrained")
+VERDICTS = ("measured", "poorly_constrained", "central", "not_constrained", "model_limited")
+NOISE_FACTOR = 2.0      # residual RMS per coordinate above this x the detector's median sigma_px: model-limited
 
 
 @dataclass(frozen=True)
@@ -86,6 +96,52 @@ def pupil_figures(lens, std: dict, edge_rho=None) -> dict:
                     lens.config()["rho_s"], edge)
 
 
+# --- does the fit reach the noise? ------------------------------------------------------------------
+
+def fit_limit(residuals, factor: float = NOISE_FACTOR) -> dict | None:
+    """The residual RMS per coordinate of a residuals table (du, dv) against the median sigma_px the
+    detector reported for the same corners; model_limited when rms > factor x that sigma (see the
+    module doc). None when the table carries no finite, positive sigma_px."""
+    if residuals is None or "sigma_px" not in residuals.columns or not len(residuals):
+        return None
+    s = pd.to_numeric(residuals["sigma_px"], errors="coerce").to_numpy(dtype=float)
+    s = s[np.isfinite(s) & (s > 0)]
+    if not s.size:
+        return None
+    du, dv = residuals["du"].to_numpy(dtype=float), residuals["dv"].to_numpy(dtype=float)
+    rms = float(np.sqrt(np.mean(du * du + dv * dv) / 2))
+    sigma = float(np.median(s))
+    return {"rms_coord_px": rms, "detector_sigma_px": sigma, "ratio": rms / sigma, "factor": float(factor),
+            "model_limited": bool(rms > factor * sigma),
+            "rule": f"model-limited when the residual RMS per coordinate is above {factor:g}x the median sigma_px "
+                    "the detector reported for the corners"}
+
+
+def fit_limit_text(lim: dict, prefix: bool = True) -> str:
+    """One line with both numbers and the rule (prefix: say "model-limited fit" / "fit at the noise")."""
+    nums = (f"residual {lim['rms_coord_px']:.3g} px per coordinate = {lim['ratio']:.3g}x the detector's median "
+            f"sigma_px {lim['detector_sigma_px']:.3g} px")
+    if lim["model_limited"]:
+        return f"model-limited fit: {nums}, above the {lim['factor']:g}x limit" if prefix else \
+            f"{nums}, above the {lim['factor']:g}x limit"
+    return f"fit at the detector noise: {nums} (model-limited above {lim['factor']:g}x)"
+
+
+def search_bound_text(fit: dict) -> str | None:
+    """"rho_s ended at the lower bound of its search (...)" when the calibrator recorded that its
+    search ended on an end of its range ([fit] rho_s_at_bound, rho_s_bound, rho_s_search_range)."""
+    fit = fit or {}
+    if not fit.get("rho_s_at_bound"):
+        return None
+    rho, rng = fit.get("rho_s"), fit.get("rho_s_search_range")
+    if rng is None or rho is None or len(rng) != 2:
+        return "rho_s ended at a bound of its search"
+    lo, hi = (float(x) for x in rng)
+    side = "lower" if abs(rho - lo) <= abs(rho - hi) else "upper"
+    return (f"rho_s ended at the {side} bound of its search ({rho:.1f} px, searched {lo:.1f}-{hi:.1f} px): "
+            "an end of the range, not an optimum")
+
+
 # --- tests -----------------------------------------------------------------------------------------
 
 def nested_test(ssr_full, p_full, ssr_nested, n_resid, q=len(PUPIL)) -> dict:
@@ -124,8 +180,10 @@ def pupil_test(fit: dict, figures: dict) -> dict:
 # --- the verdict -----------------------------------------------------------------------------------
 
 def classify(c2: float, std_c2: float, p_value: float, std_edge_mm: float,
-             th: PupilThresholds = PupilThresholds()) -> str:
+             th: PupilThresholds = PupilThresholds(), model_limited: bool = False) -> str:
     """One of VERDICTS (see the module doc)."""
+    if model_limited:
+        return "model_limited"
     rel = std_c2 / abs(c2) if c2 != 0 else math.inf
     if not np.isfinite(std_c2):
         return "not_constrained"
@@ -141,29 +199,40 @@ def verdict_text(p: dict) -> str:
     test = f"{p['test_test']} p = {p['test_p_value']:.3g}"
     th = p["thresholds"]
     v = p["verdict"]
+    bound = f"; {p['search_bound']}" if p.get("search_bound") else ""
+    if v == "model_limited":
+        return (f"pupil shift not measured: the fit is model-limited ({fit_limit_text(p['fit_limit'], False)}), "
+                f"so the nested test does not apply; misfit dominates: the pupil terms may be absorbing it "
+                f"({c2}, {test}){bound}")
     if v == "measured":
-        return f"pupil shift measured: {c2} ({edge}; no-pupil model rejected, {test})"
+        return f"pupil shift measured: {c2} ({edge}; no-pupil model rejected, {test}){bound}"
     if v == "poorly_constrained":
         return (f"pupil shift detected but poorly constrained: {c2} ({100 * p['rel_std_c2']:.0f}% relative std; "
-                f"{test}): use boards at more distances")
+                f"{test}): use boards at more distances{bound}")
     if v == "central":
         return (f"no pupil shift detected ({test}); the data bound it: |r_o| at the edge < "
-                f"{3 * p['std_r_o_edge_mm']:.2g} mm (3 sigma), consistent with a central lens")
+                f"{3 * p['std_r_o_edge_mm']:.2g} mm (3 sigma), consistent with a central lens{bound}")
     return (f"pupil shift not constrained by this data set: use boards at more distances ({c2}, {test}; "
-            f"3-sigma edge bound {3 * p['std_r_o_edge_mm']:.2g} mm > {th['min_shift_mm']:g} mm)")
+            f"3-sigma edge bound {3 * p['std_r_o_edge_mm']:.2g} mm > {th['min_shift_mm']:g} mm){bound}")
 
 
-def verdict_record(figures: dict, test: dict, th: PupilThresholds = PupilThresholds()) -> dict:
-    """The verdict record: the figures, test_* keys, thresholds, verdict and verdict_text."""
+def verdict_record(figures: dict, test: dict, th: PupilThresholds = PupilThresholds(), limit: dict | None = None,
+                   search_bound: str | None = None) -> dict:
+    """The verdict record: the figures, test_* keys, thresholds, fit_limit (fit_limit(), None without
+    sigma_px), model_limited, search_bound (search_bound_text()), verdict and verdict_text."""
     out = {**{k: figures[k] for k in FIGURE_KEYS}, **{f"test_{k}": test[k] for k in TEST_KEYS},
-           "thresholds": asdict(th)}
-    out["verdict"] = classify(figures["c2"], figures["std_c2"], test["p_value"], figures["std_r_o_edge_mm"], th)
+           "thresholds": asdict(th), "fit_limit": limit, "model_limited": bool(limit and limit["model_limited"]),
+           "search_bound": search_bound}
+    out["verdict"] = classify(figures["c2"], figures["std_c2"], test["p_value"], figures["std_r_o_edge_mm"], th,
+                              out["model_limited"])
     out["verdict_text"] = verdict_text(out)
     return out
 
 
-def verdict(figures: dict, nested: dict | None, alpha: float, tol_mm: float) -> str:
+def verdict(figures: dict, nested: dict | None, alpha: float, tol_mm: float, limit: dict | None = None,
+            search_bound: str | None = None) -> str:
     """The calibrator's one-line verdict ([fit] verdict): figures from pupil_summary, nested from
-    nested_test (None when it did not run), alpha and the 3-sigma edge bound tol_mm."""
+    nested_test (None when it did not run), alpha, the 3-sigma edge bound tol_mm, limit from
+    fit_limit(result.residuals) and search_bound from search_bound_text([fit])."""
     th = PupilThresholds(alpha=alpha, min_shift_mm=tol_mm)
-    return verdict_record(figures, pupil_test({"nested": nested}, figures), th)["verdict_text"]
+    return verdict_record(figures, pupil_test({"nested": nested}, figures), th, limit, search_bound)["verdict_text"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from calib.pupil import fit_limit_text
 from harness.pipeline import load_config, run_study
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,6 +49,8 @@ def headline(s: dict, out: Path) -> str:
                      f" (whole circle: p95 {_g(err.get('angle_p95_deg'))} deg)")
     for mode, d in s.get("detector", {}).items():
         lines.append(f"  detector {mode}: {d['detected']}/{d['visible']} corners, {_g(d['rms_coord_px'])} px RMS per coordinate")
+    for model, lim in s.get("fit_limit", {}).items():
+        lines.append(f"  {model}: {fit_limit_text(lim)}")
     if s.get("pupil"):
         lines.append(f"  pupil: {s['pupil']['verdict_text']}")
     return "\n".join(lines)

@@ -165,13 +165,18 @@ def scene_dict(cfg: StudyConfig) -> dict:
 
 # --- corners ---------------------------------------------------------------------------------
 def add_noise(corners, sigma: float, seed: int):
-    """Gaussian corner noise (px per coordinate), reproducible from the seed."""
+    """Gaussian corner noise (px per coordinate), reproducible from the seed.
+
+    Each corner's sigma_px (the detector's uncertainty, SPEC 6) grows to hypot(sigma_px, sigma), or
+    becomes sigma for truth corners without one: the uncertainty of the corners the fits see, which
+    calib.pupil.fit_limit judges a fit against."""
     if sigma <= 0:
         return corners
     out = corners.copy()
     rng = np.random.default_rng([int(seed), 0x6e6f697365])
     out["u"] = out["u"] + rng.normal(0.0, sigma, len(out))
     out["v"] = out["v"] + rng.normal(0.0, sigma, len(out))
+    out["sigma_px"] = np.hypot(out["sigma_px"], sigma) if "sigma_px" in out.columns else float(sigma)
     return out
 
 

@@ -12,7 +12,8 @@ rms_ame (per coordinate), rms_point_central, rms_point_ame, improvement_percent,
 split_zenith_deg, regions {label: {NF, HF, all}}, table1 {label: {mean_norm, sd_x, sd_y, ...}},
 ray_error {label: {angle_p50_deg, angle_p95_deg, angle_max_deg, angle_hf_max_deg, reproj_1m_p95_px,
 reproj_10m_p95_px, ray_dist_p95_mm, alignment, ...}}, held_out, params, fit, pupil (c2, std_c2,
-b2, std_b2, r_o_edge_mm, test_p_value, verdict, verdict_text, ...), timings, versions,
+b2, std_b2, r_o_edge_mm, test_p_value, fit_limit, model_limited, search_bound, verdict, verdict_text, ...),
+fit_limit {label: calib.pupil.fit_limit: the residual against the detector's sigma_px}, timings, versions,
 interpretation (the sentences). NaN is written as null.
 
 Table 1 follows the paper (Simioni et al. 2024, Table 1 and Sec. 4.2): "Average [px]" is
@@ -33,7 +34,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from calib.pupil import PupilThresholds, pupil_figures, pupil_test, verdict_record
+from calib.pupil import (PupilThresholds, fit_limit, fit_limit_text, pupil_figures, pupil_test, search_bound_text,
+                         verdict_record)
 from common.atomic import atomic_write_text
 from common.jsonfile import write_json
 
@@ -47,15 +49,18 @@ REPORT_FILES = ("summary.json", "report.md", "table1.csv", "table1.md")
 
 # --- pupil observability -------------------------------------------------------------------------
 
-def pupil_observability(lens, truth=None, th: PupilThresholds = PupilThresholds()) -> dict | None:
-    """The pupil verdict record of a result with pupil terms (calib.pupil), scored against the truth."""
+def pupil_observability(lens, truth=None, th: PupilThresholds = PupilThresholds(), residuals=None) -> dict | None:
+    """The pupil verdict record of a result with pupil terms (calib.pupil), scored against the truth.
+
+    residuals: the fit's residual table; with the detector's sigma_px in it, a model-limited fit
+    (calib.pupil.fit_limit) gets the verdict that the nested test does not apply."""
     if not lens.has_pupil:
         return None
     fit = getattr(lens, "fit", None) or {}
     record = fit.get("pupil") if isinstance(fit.get("pupil"), dict) else {}
     # "the edge": the calibrator's (the outermost observed radius) when it gives one, else the image circle
     figures = pupil_figures(lens, fit_std(lens), record.get("edge_rho_px"))
-    out = verdict_record(figures, pupil_test(fit, figures), th)
+    out = verdict_record(figures, pupil_test(fit, figures), th, fit_limit(residuals), search_bound_text(fit))
     tail = {k: out.pop(k) for k in ("verdict", "verdict_text")}
     corr = {k: v for k, v in record.items() if k.startswith("corr")}
     if corr:
@@ -205,6 +210,7 @@ def build_summary(comparisons: dict, truth, split_deg, pupil, timings, versions)
     s["params"] = {k: c.summary()["params"] for k, c in comparisons.items() if c.params is not None}
     s["fit"] = {k: {kk: v for kk, v in (c.lens.fit or {}).items() if not isinstance(v, dict)}
                 for k, c in comparisons.items() if getattr(c.lens, "fit", None)}
+    s["fit_limit"] = {k: lim for k, c in comparisons.items() if (lim := fit_limit(c.residuals)) is not None}
     s["pupil"] = pupil
     s["timings"] = dict(timings or {})
     s["versions"] = dict(versions) if versions else default_versions()
@@ -261,6 +267,8 @@ def interpret(s: dict, config_names: dict | None = None) -> list[str]:
                     out.append(f"{k}: {name} came back at {c['recovered']:.4g} (truth {c['truth']:.4g}); coefficients "
                                f"defined relative to each lens's own {name} are not comparable, so compare the curves "
                                f"(radial_curves.png, pupil.png), not those coefficients.")
+    for k, lim in s.get("fit_limit", {}).items():
+        out.append(f"{k}: {fit_limit_text(lim)}.")
     if s["pupil"]:
         out.append(f"Pupil: {s['pupil']['verdict_text']}.")
     return out
@@ -328,6 +336,10 @@ def _pupil_section(p: dict | None, has_fig: bool) -> list[str]:
                  f"{p['thresholds']['alpha']:g}, relative std of c2 <= {p['thresholds']['max_rel_std']:g}, "
                  f"3-sigma edge bound <= {p['thresholds']['min_shift_mm']:g} mm for a 'central' finding.")
     lines.append("")
+    if p.get("fit_limit"):
+        lim = p["fit_limit"]
+        lines += [f"Does the fit reach the noise? {fit_limit_text(lim)}; rule: {lim['rule']} (then the nested "
+                  "test does not apply and the verdict says so).", ""]
     if p.get("test_rms_no_pupil") is not None:
         lines.append(f"RMS without the pupil terms: {_fmt(p['test_rms_no_pupil'])} px.")
     if "corr_b2_c2" in p.get("correlations", {}):
@@ -393,7 +405,7 @@ def write_report(out_dir, *, truth, results: dict, held_out=None, timings=None, 
                                  bin_deg=bin_deg, split_deg=split)
         write_tables(comparisons[k], out)
     central, ame = _role_labels(comparisons)
-    pupil = pupil_observability(comparisons[ame].lens, truth, thresholds) if ame else None
+    pupil = pupil_observability(comparisons[ame].lens, truth, thresholds, comparisons[ame].residuals) if ame else None
     pc = pupil_curves(comparisons[ame].lens, truth) if ame else None
     if pc is not None:
         plots.pupil_curves({ame: pc}, out / "pupil.png", title="Pupil shift: recovered (band) against truth")

@@ -89,6 +89,25 @@ def test_fisheye1_board_shear_is_the_gap_to_the_peer(fisheye1):
     assert _per_image_mean(res.residuals) < 0.2413
 
 
+def test_fisheye1_ame_verdict_does_not_claim_a_pupil_past_the_noise(fisheye1):
+    """Issue 14: the printed board's shear (the test above: k = -0.003, tens of its std) and what the
+    model cannot follow leave Fisheye1's AME residual far above the detector's own noise, while a
+    nested F-test assumes that the larger model fits to the noise. So with the residual above 2x the
+    corners' median sigma_px (calib.pupil.fit_limit) the verdict says the test does not apply, not
+    "measured"; the report's verdict (reports.report) says the same."""
+    from calib.pupil import fit_limit, fit_limit_text
+    from reports.report import pupil_observability
+
+    res = calib.calibrate(fisheye1, "ame", (1032, 778))
+    lim = fit_limit(res.residuals)
+    v = res.fit["verdict"]
+    print(f"\nFisheye1 AME: {fit_limit_text(lim)}\n{v}")
+    assert lim is not None and lim["model_limited"], "the premise: a sheared board the model cannot fit to the noise"
+    assert v.startswith("pupil shift not measured") and "nested test does not apply" in v
+    assert "misfit dominates: the pupil terms may be absorbing it" in v
+    assert pupil_observability(res.lens, residuals=res.residuals)["verdict"] == "model_limited"
+
+
 def test_board_affine_recovers_a_sheared_target_exactly():
     """Perfect corners of an ocam truth seen on a board printed with Y scale 1.002 and shear -0.003: the
     fit with board_affine recovers both and every intrinsic; the plain fit cannot absorb them."""

@@ -54,6 +54,9 @@ def test_noise_is_reproducible_and_has_the_asked_sigma():
     assert a.equals(b) and not a.equals(add_noise(c, 0.3, seed=5))
     sd = np.std(np.concatenate([a["u"], a["v"]]))
     assert abs(sd / 0.3 - 1) < 4 / np.sqrt(2 * len(c))      # 4 sigma of the sample SD
+    # the corners' uncertainty follows: the added noise alone, or in quadrature with a detector's sigma_px
+    assert np.all(a["sigma_px"] == 0.3)
+    assert np.allclose(add_noise(c.assign(sigma_px=0.4), 0.3, seed=4)["sigma_px"], 0.5, rtol=1e-15)
     assert add_noise(c, 0.0, seed=4) is c
 
 

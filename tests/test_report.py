@@ -6,13 +6,13 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 import lens_models as lm
 import lens_models.examples  # noqa: F401  (lm.examples)
 from reports import CompareError
-from reports import stats as S
 from reports import report as R
-from calib.pupil import classify
+from calib.pupil import classify, fit_limit, search_bound_text
 
 GRID = 48
 
@@ -88,6 +88,40 @@ def test_every_file_is_written(written):
     assert not (out / "ocam_params.csv").exists()                 # not the truth's family
 
 
+def _zenith_deg(d):
+    return np.degrees(np.arctan2(np.hypot(d[:, 0], d[:, 1]), d[:, 2]))
+
+
+def independent_ray_p95(result, truth, residuals, n=GRID):
+    """The calibrated field and the p95 ray angle of SPEC 7 re-derived without reports.stats/align: the
+    grid of n pixel centres along the longer side; the field = the 99th percentile of the corners'
+    true zenith; the rigid alignment (the pair is non-central) by scipy least_squares on the documented
+    cost, the point-to-ray distance of truth points at 1 m and 10 m over the distance, inside the field."""
+    w, h = truth.image_size
+    step = (max(w, h) - 1) / (n - 1)
+    uu, vv = np.meshgrid(np.arange(0.0, w - 1 + 1e-9, step), np.arange(0.0, h - 1 + 1e-9, step))
+    q = np.stack([uu.ravel(), vv.ravel()], -1)
+    rt, rr = truth.unproject(q), result.unproject(q)
+    ok = rt.valid & rr.valid & np.isfinite(rt.direction).all(1) & np.isfinite(rr.direction).all(1)
+    ot, dt, o_r, d_r = rt.origin[ok], rt.direction[ok], rr.origin[ok], rr.direction[ok]
+    field = np.quantile(_zenith_deg(truth.unproject(residuals[["u", "v"]].to_numpy()).direction), 0.99)
+    inside = _zenith_deg(dt) <= field
+
+    def cost(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix()
+        o, d = o_r[inside] @ R.T + x[3:], d_r[inside] @ R.T
+        out = []
+        for s in (1000.0, 10000.0):
+            wv = ot[inside] + s * dt[inside] - o
+            out.append((wv - np.sum(wv * d, 1)[:, None] * d) / s)
+        return np.concatenate(out).ravel()
+
+    x = least_squares(cost, np.zeros(6), x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    d = d_r @ Rotation.from_rotvec(x[:3]).as_matrix().T
+    angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(d, dt), axis=1), np.sum(d * dt, 1)))
+    return field, np.quantile(angle, 0.95)
+
+
 def test_summary_keys_and_consistency_with_tables(case, written):
     truth, results = case
     out, s = written
@@ -96,19 +130,22 @@ def test_summary_keys_and_consistency_with_tables(case, written):
               "ray_error", "timings", "versions", "pupil", "table1", "interpretation", "split_zenith_deg"):
         assert k in js, k
     assert js["timings"] == {"calibrate_s": 1.5} and js["versions"] == {"hhcal": "test"}
-    for label, (_, _, res) in results.items():
-        direct = S.residual_stats(res.du, res.dv)
+    for label, (lens, _, res) in results.items():
+        du, dv = res.du.to_numpy(), res.dv.to_numpy()          # the SPEC 7 definitions, written out here
         key = "rms_central" if label == "ocam" else "rms_ame"
-        assert js[key] == pytest.approx(direct["rms_coord"], rel=1e-12)
+        assert js[key] == pytest.approx(np.sqrt(np.mean(du ** 2 + dv ** 2) / 2), rel=1e-12)
+        assert js["rms_point_" + key[4:]] == pytest.approx(np.sqrt(np.mean(du ** 2 + dv ** 2)), rel=1e-12)
         regions = pd.read_csv(out / f"{label}_regions.csv").set_index("region")
         assert regions.loc["all", "rms_coord"] == pytest.approx(js[key], rel=1e-9)
         assert js["regions"][label]["HF"]["rms_coord"] == pytest.approx(regions.loc["HF", "rms_coord"], rel=1e-9)
-        assert js["regions"][label]["NF"]["n"] + js["regions"][label]["HF"]["n"] == direct["n"]
-        assert js["table1"][label]["sd_x"] == pytest.approx(direct["sd_x"], rel=1e-12)
-        field = S.with_true_zenith(results[label][2], truth)["zenith_true"].quantile(S.FIELD_QUANTILE)
-        ray = S.ray_error(results[label][0], truth, grid=GRID, field_deg=field).summary()
-        assert js["ray_error"][label]["field_deg"] == pytest.approx(field, rel=1e-12)
-        assert js["ray_error"][label]["angle_p95_deg"] == pytest.approx(ray["angle_p95_deg"], rel=1e-12)
+        assert js["regions"][label]["NF"]["n"] + js["regions"][label]["HF"]["n"] == len(res)
+        sd_x = np.sqrt(np.sum((du - du.mean()) ** 2) / (len(du) - 1))
+        assert js["table1"][label]["sd_x"] == pytest.approx(sd_x, rel=1e-12)
+        field, p95 = independent_ray_p95(lens, truth, res)
+        assert js["ray_error"][label]["field_deg"] == pytest.approx(field, rel=1e-9)
+        # two solvers of one least-squares problem: equal to their convergence (1e-10 in the
+        # parameters moves the p95 angle by far less than 1e-6 of itself)
+        assert js["ray_error"][label]["angle_p95_deg"] == pytest.approx(p95, rel=1e-6)
     t1 = pd.read_csv(out / "table1.csv")
     res_rows = t1[t1.kind == "residual"].set_index("key")
     assert res_rows.loc["mean_norm", "ocam"] == pytest.approx(js["table1"]["ocam"]["mean_norm"], rel=1e-9)
@@ -182,6 +219,45 @@ def test_pupil_observability_falls_back_to_a_wald_test_and_scores_truth():
     pc = R.pupil_observability(central)
     assert pc["verdict"] == "central" and "consistent with a central lens" in pc["verdict_text"]
     assert R.pupil_observability(lm.examples.example_lens("ocam")) is None
+
+
+def test_fit_limit_against_the_detectors_sigma_on_hand_numbers():
+    # du = +-0.05, dv = 0: RMS per coordinate sqrt(0.05^2 / 2) = 0.0354 px; median sigma_px 0.02 (0.01 and
+    # 0.9 are the tails, the median ignores them): 1.77x, inside the 2x rule; at median 0.015, 2.36x: above it
+    r = pd.DataFrame({"du": [0.05, -0.05, 0.05, -0.05, 0.05], "dv": 0.0, "sigma_px": [0.01, 0.02, 0.02, 0.03, 0.9]})
+    lim = fit_limit(r)
+    assert lim["rms_coord_px"] == pytest.approx(0.05 / np.sqrt(2), rel=1e-12)
+    assert lim["detector_sigma_px"] == 0.02 and lim["ratio"] == pytest.approx(0.05 / np.sqrt(2) / 0.02)
+    assert not lim["model_limited"] and "2x" in lim["rule"]
+    assert fit_limit(r.assign(sigma_px=[0.01, 0.015, 0.015, 0.02, 0.9]))["model_limited"]
+    assert fit_limit(r.drop(columns="sigma_px")) is None and fit_limit(r.assign(sigma_px=np.nan)) is None
+
+
+def test_a_model_limited_fit_does_not_claim_a_measured_pupil():
+    """A rejected no-pupil model with a tight c2 is "measured" at the noise, but not when the residual is
+    5x the detector's sigma_px: then the nested test does not apply and the verdict says why."""
+    lens = _ame_with({"std": {"c2": 1e-5, "b2": 1e-5}, "nested": {"f_stat": 80.0, "p_value": 1e-30}})
+    rng = np.random.default_rng(3)
+    du, dv = rng.normal(0.0, 0.1, 400), rng.normal(0.0, 0.1, 400)
+    at_noise = R.pupil_observability(lens, residuals=pd.DataFrame({"du": du, "dv": dv, "sigma_px": 0.1}))
+    assert at_noise["verdict"] == "measured" and not at_noise["model_limited"]
+    misfit = R.pupil_observability(lens, residuals=pd.DataFrame({"du": du, "dv": dv, "sigma_px": 0.02}))
+    assert misfit["verdict"] == "model_limited" and misfit["model_limited"]
+    assert misfit["fit_limit"]["ratio"] == pytest.approx(np.sqrt(np.mean(du ** 2 + dv ** 2) / 2) / 0.02)
+    text = misfit["verdict_text"]
+    assert "measured" not in text.replace("not measured", "") and "nested test does not apply" in text
+    assert "misfit dominates: the pupil terms may be absorbing it" in text and "0.02 px" in text
+    assert R.pupil_observability(lens)["verdict"] == "measured"          # no sigma_px: no check
+
+
+def test_a_rho_s_on_its_search_bound_is_reported():
+    fit = {"std": {"c2": 1e-5, "b2": 1e-5}, "rho_s": 120.0, "rho_s_at_bound": True, "rho_s_bound": 120.0,
+           "rho_s_search_range": [120.0, 300.0]}
+    p = R.pupil_observability(_ame_with(fit))
+    assert p["search_bound"].startswith("rho_s ended at the lower bound of its search (120.0 px, searched 120.0-300.0")
+    assert p["verdict_text"].endswith(p["search_bound"])
+    assert search_bound_text({**fit, "rho_s": 300.0}).startswith("rho_s ended at the upper bound")
+    assert search_bound_text({**fit, "rho_s_at_bound": False}) is None
 
 
 def test_bad_inputs_are_one_line_errors(case, tmp_path):

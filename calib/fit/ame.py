@@ -15,7 +15,7 @@ from lens_models import AmeModel, point_zenith_deg
 
 from ..checks import CalibError
 from ..problem import BundleProblem
-from ..pupil import nested_test, pupil_summary, verdict
+from ..pupil import fit_limit, nested_test, pupil_summary, search_bound_text, verdict
 from . import ocam
 from .ame_search import AmeSearch
 from .stages import WORK_ZENITH, Fit, board_terms, carry, declared, say
@@ -231,4 +231,5 @@ def finish(result, fit, obs, table, opts):
         f["nested"] = test
         f["rho_s_curve"]["rho_s_nested"] = [float(rho_n)]
         f["rho_s_curve"]["rms_coord_nested"] = [float(test["rms_coord_nested"])]
-    f["verdict"] = verdict(f["pupil"], test, opts.alpha, opts.pupil_tol_mm)
+    f["verdict"] = verdict(f["pupil"], test, opts.alpha, opts.pupil_tol_mm, fit_limit(result.residuals),
+                           search_bound_text(f))
