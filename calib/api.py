@@ -57,7 +57,7 @@ def calibrate(corners, model, image_size, *, order=None, **options) -> CalibResu
 def fit_poses(lens, corners, **options):
     """Intrinsics fixed, every view's pose re-fitted: (poses_df, residuals_df) (held-out evaluation)."""
     opts = Options.from_kwargs(options)
-    table = check_corners(corners, lens.image_size, min_views=1)
+    table = check_corners(corners, lens.image_size, min_views=1, intrinsics=False)
     obs = observations_from_table(table)
     prob, res = refit_poses(lens, obs, opts)
     if not res.converged and not opts.allow_unconverged:

@@ -39,8 +39,11 @@ def check_model(model):
         raise CalibError(f"unknown model {model!r} (known: {', '.join(known)})")
 
 
-def check_corners(corners, image_size, min_views=MIN_VIEWS) -> pd.DataFrame:
-    """The usable corner rows (views with too few corners dropped), or a CalibError saying why not."""
+def check_corners(corners, image_size, min_views=MIN_VIEWS, intrinsics=True) -> pd.DataFrame:
+    """The usable corner rows (views with too few corners dropped), or a CalibError saying why not.
+
+    intrinsics: the corners are to determine intrinsics (False: poses alone, the intrinsics fixed),
+    so boards that never move are degenerate; a pose fit works with any number of views."""
     if not isinstance(corners, pd.DataFrame):
         raise CalibError(f"corners must be a table (pandas DataFrame), got {type(corners).__name__}")
     missing = [c for c in CORNER_COLUMNS if c not in corners.columns]
@@ -71,7 +74,8 @@ def check_corners(corners, image_size, min_views=MIN_VIEWS) -> pd.DataFrame:
     n_views = df["pose"].nunique()
     if n_views < min_views:
         raise CalibError(f"too few views: {n_views} with at least {MIN_CORNERS_PER_VIEW} corners (need {min_views})")
-    _check_not_one_place(df)
+    if intrinsics:
+        _check_not_one_place(df)
     return df
 
 

@@ -181,10 +181,17 @@ def add_noise(corners, sigma: float, seed: int):
 
 
 def split_held_out(corners, every: int):
+    """(train, held): every `every`-th pose held out of the fit (0: none). A held-out view with fewer
+    corners than a pose fit takes (a board mostly not found) is in neither, so the held-out set
+    may end empty (run_study says so)."""
+    from calib.checks import MIN_CORNERS_PER_VIEW
+
     if every <= 0:
         return corners, corners.iloc[0:0]
     held = (corners["pose"].to_numpy() % every) == every - 1
-    return corners[~held].reset_index(drop=True), corners[held].reset_index(drop=True)
+    test = corners[held]
+    usable = test.groupby("pose")["corner"].transform("size").to_numpy() >= MIN_CORNERS_PER_VIEW
+    return corners[~held].reset_index(drop=True), test[usable].reset_index(drop=True)
 
 
 def _progress(msg: str, quiet: bool):
@@ -263,6 +270,9 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     fit_corners = add_noise(detected[cfg.corners], cfg.noise_px, scene.seed)
     write_table(fit_corners, out / "corners_fit.csv")
     train, held = split_held_out(fit_corners, cfg.held_out_every)
+    if cfg.held_out_every and not len(held):
+        _progress(f"held-out set empty: no pose held out (every {cfg.held_out_every}th) has enough corners "
+                  "for a pose fit; no held-out figures", quiet)
 
     from calib.fit import pipeline      # (fit, default order): a model with a default order takes one
 
@@ -311,6 +321,8 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     summary["timings"] = timings
     summary["detector"] = detector
     summary["outliers"] = outliers
+    summary["held_out_split"] = {"every": cfg.held_out_every, "views": int(held["pose"].nunique()),
+                                 "corners": int(len(held))}
     summary["study"] = dataclasses.asdict(cfg) | {"scene": scene.to_dict(), "lens": lens.name}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=json_default) + "\n")
     return (summary, fitted) if return_results else summary

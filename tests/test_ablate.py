@@ -404,6 +404,46 @@ def test_dask_path_runs_toy_cells_like_the_pool(tmp_path):
     assert (tmp_path / "pool" / "results.csv").read_bytes() == (tmp_path / "dask" / "results.csv").read_bytes()
 
 
+# --- studies with few views (issue 14 part 3) ----------------------------------------------------
+
+def test_sweep_of_an_eight_pose_scene_finishes_every_cell(tmp_path):
+    """8 poses, every 5th held out: the held-out refit has one view (pose 4), and a pose fit of one
+    view is not the intrinsics' degenerate set "every view shows the board in the same place"."""
+    text = (f'lens = "pancam_like"\nscene = "{SCENE}"\nseeds = [1]\nmodels = ["ame"]\ncorners = "truth"\n'
+            'noise_px = 0.1\nheld_out_every = 5\nrho_s = "fixed"\n[calib]\name = { nested = false }\n'
+            '[factors]\nshift_scale = [0.0, 1.0, 2.0]\n')
+    (tmp_path / "sweep.toml").write_text(text)
+    sw = load_sweep(tmp_path / "sweep.toml")
+    assert [c.study["scene"]["poses"]["count"] for c in expand(sw)] == [8] * 3
+    rc = hhcal(["ablate", "--sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "out"), "--workers", "1",
+                "--quiet"])
+    df = pd.read_csv(tmp_path / "out" / "results.csv")
+    errors = [p.read_text().splitlines()[0] for p in (tmp_path / "out" / "cells").glob("*/error.txt")]
+    assert rc == 0 and len(df) == 3 and not errors, errors
+    for c in expand(sw):
+        s = json.loads((tmp_path / "out" / "cells" / c.id / "summary.json").read_text())
+        assert s["held_out_split"] == {"every": 5, "views": 1, "corners": 54}
+        # AME is the truth's family: one view, its 6 pose parameters fitted to 108 coordinates with
+        # 0.1 px noise, gives an RMS per coordinate of 0.1 sqrt(1 - 6/108) = 0.097 px, whose relative
+        # standard deviation is 1 / sqrt(2 * 102) = 7%: within 4 of them
+        held = s["held_out"]["ame"]["rms_coord"]
+        assert abs(held / 0.097 - 1) < 4 * 0.07, held
+
+
+def test_held_out_view_too_small_for_a_pose_fit_leaves_an_empty_held_out_set():
+    """A held-out board found with 5 corners (a pose fit takes 8) is left out: the held-out set ends
+    empty instead of failing the study."""
+    from harness.pipeline import split_held_out
+
+    rows = [(pose, k) for pose in range(8) for k in range(5 if pose == 4 else 54)]
+    corners = pd.DataFrame({"pose": [p for p, _ in rows], "corner": [k for _, k in rows],
+                            "X": 0.0, "Y": 0.0, "Z": 0.0, "u": 1.0, "v": 1.0})
+    train, held = split_held_out(corners, 5)
+    assert len(held) == 0 and sorted(train["pose"].unique()) == [0, 1, 2, 3, 5, 6, 7]
+    train, held = split_held_out(corners, 3)                 # poses 2 and 5 held, both whole
+    assert sorted(held["pose"].unique()) == [2, 5] and len(held) == 108 and len(train) == 5 * 54 + 5
+
+
 @pytest.mark.parametrize("name", ["ablation_default.toml", "ablation_ci.toml"])
 def test_shipped_sweeps_expand(name, capsys):
     sw = load_sweep(ROOT / "scenes" / name)
