@@ -446,7 +446,25 @@ def test_held_out_view_too_small_for_a_pose_fit_leaves_an_empty_held_out_set():
 
 @pytest.mark.parametrize("name", ["ablation_default.toml", "ablation_ci.toml"])
 def test_shipped_sweeps_expand(name, capsys):
-    sw = load_sweep(ROOT / "scenes" / name)
-    cells = expand(sw)
-    assert len(cells) == sw.n_combinations * len(sw.seeds)
+    """The cells are the crossing of the levels the file lists, read here from the raw TOML (not
+    the parser's count): parts in file order, factors crossed in file order, seeds innermost, and
+    each part's and the file's constants in every cell of that part."""
+    import itertools
+    import tomllib
+
+    raw = tomllib.loads((ROOT / "scenes" / name).read_text())
+    parts = raw.get("parts") or [{"name": "main", "factors": raw["factors"]}]
+
+    def level(factor, v):      # a distance level of one [lo, hi] range is a list of one range
+        return [v] if factor == "distance_mm" and not isinstance(v[0], list) else v
+
+    expected = [(p["name"], list(zip(p["factors"], combo)), seed)
+                for p in parts for combo in itertools.product(*p["factors"].values()) for seed in raw["seeds"]]
+    cells = expand(load_sweep(ROOT / "scenes" / name))
+    assert [(c.part, list(c.levels.items()), c.seed) for c in cells] == \
+        [(part, [(f, level(f, v)) for f, v in levels], seed) for part, levels, seed in expected]
+    for c in cells:
+        part = next(p for p in parts if p["name"] == c.part)
+        for f, v in [(f, v) for f, v in {**raw, **part}.items() if f in FACTORS]:
+            assert c.effective[f] == level(f, v), (c.label(), f)
     assert all(c.study["corners"] == "truth" for c in cells)     # no rendering: fits the make target's budget
