@@ -5,8 +5,9 @@
 
 Lenses: ame = pancam_like scaled to the image size; traced = the Fisheye-Nikkor 6 mm of
 ../shared/data/lenses at the pitch that puts its 220-degree circle on the image (1024 px:
-0.023 mm), symmetric (chief-ray table) and a tolerance draw (seed 3: full trace of every
-ray). Unproject: numpy (float64) and Dr.Jit (llvm, float32, the sensor's path), pixels uniform
+0.023 mm), symmetric (chief-ray table) and a tolerance draw (seed 3): full trace of every
+ray, and with render_table_px = 4 (Dr.Jit: the nominal table plus a bicubic table of the draw's
+corrections, built on first use: its build time is in "first call"). Unproject: numpy (float64) and Dr.Jit (llvm, float32, the sensor's path), pixels uniform
 over the sensor, median of reps after a warm-up (Dr.Jit: kernel compilation reported apart).
 Render: the pancam_60 board at its pose nearest the axis, same film, sampler and integrator,
 the sensors alternating. Prints a markdown table of ratios (traced / ame).
@@ -36,8 +37,10 @@ def lenses(size: int):
     presc = load_prescription(shared_lenses_dir() / "nikkor_6mm_f2.8.toml")
     pitch = 11.69026 / (size / 2.0 - 4.0)          # the 110-degree circle 4 px inside the image
     sym = TracedModel((size, size), None, 110.0, presc, pitch, name="nikkor6")
-    draw = TracedModel((size, size), None, 110.0, tolerance.draw(presc, 3), pitch, name="nikkor6_draw3")
-    return {"ame": ame, "traced": sym, "traced draw": draw}
+    d3 = tolerance.draw(presc, 3)
+    draw = TracedModel((size, size), None, 110.0, d3, pitch, name="nikkor6_draw3")
+    tab = TracedModel((size, size), None, 110.0, d3, pitch, name="nikkor6_draw3", render_table_px=4.0)
+    return {"ame": ame, "traced": sym, "traced draw": draw, "traced draw, render table 4 px": tab}
 
 
 def _median_time(fn, reps):
@@ -63,7 +66,7 @@ def bench_unproject(models, n, reps):
     for name, m in models.items():
         w, h = m.image_size
         q = rng.uniform([-0.5, -0.5], [w - 0.5, h - 0.5], (n, 2))
-        nn = n if name != "traced draw" else max(n // 10, 1000)     # the numpy full trace is slower
+        nn = n if "draw" not in name else max(n // 10, 1000)     # the numpy full trace is slower
         qn = q[:nn]
         m.unproject(qn[:1000])
         t_np = _median_time(lambda: m.unproject(qn), reps)
@@ -123,7 +126,7 @@ def bench_render(models, spp, reps):
 def markdown(un, rd, size, spp, variant, n) -> str:
     lines = [f"Traced-lens benchmark ({os.cpu_count()} CPU threads, Mitsuba {variant}):", "",
              f"Unproject ({n} pixels uniform over a {size}x{size} sensor; numpy float64, Dr.Jit float32; "
-             "ratio = ame rays/s over the lens's):", "",
+             "ratio = ame rays/s over the lens's; numpy always traces a draw in full, the render table is Dr.Jit's):", "",
              "| lens | numpy rays/s | ratio | Dr.Jit rays/s | ratio | Dr.Jit first call s |", "|---|---|---|---|---|---|"]
     for r in un:
         lines.append(f"| {r['lens']} | {r['numpy_rays_s']:.3g} | {r['numpy_ratio']:.2f} | {r['drjit_rays_s']:.3g} | "

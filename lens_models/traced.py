@@ -40,7 +40,7 @@ from .trace import System, lost_reason
 
 SAMPLINGS = ("chief", "aperture")
 TABLE_KEYS = {"prescription", "prescription_sha256", "pixel_pitch_mm", "image_plane_shift_mm", "sampling", "f_number",
-              "focus_mm", "clip_semi_diameters"}
+              "focus_mm", "clip_semi_diameters", "render_table_px"}
 _TABLE_NODES = 1025            # rho nodes of the chief-ray table (measured error: see tests/test_traced.py)
 _SCAN = 4001                   # w scan of the meridional chief rays when a lens is built
 _ITER_NUMPY = 10               # full-trace fixed-point steps in double (converges to ~1e-15 mm)
@@ -152,7 +152,7 @@ class TracedModel(LensModel):
 
     def __init__(self, image_size, center, max_zenith_deg, prescription, pixel_pitch_mm, image_plane_shift_mm=0.0,
                  sampling="chief", f_number=None, focus_mm=None, clip_semi_diameters=False, name="", fit=None,
-                 check=True):
+                 check=True, render_table_px=0.0):
         super().__init__(image_size, max_zenith_deg, name, fit)
         if isinstance(prescription, (str, Path)):
             prescription = presc_mod.load(prescription)
@@ -173,6 +173,10 @@ class TracedModel(LensModel):
         self.f_number = None if f_number is None else _positive(f_number, "traced.f_number")
         self.focus_mm = None if focus_mm is None else _positive(focus_mm, "traced.focus_mm")
         self.clip = bool(clip_semi_diameters)
+        self.render_table_px = _finite(render_table_px, "traced.render_table_px")
+        if self.render_table_px < 0:
+            raise LensFileError(f"traced.render_table_px must be 0 (full trace) or a node spacing > 0, got {render_table_px!r}")
+        self._draw_tab = None
         shift = _finite(image_plane_shift_mm, "traced.image_plane_shift_mm")
         self.image_plane_shift_mm = shift
         if self.focus_mm is not None:
@@ -268,13 +272,85 @@ class TracedModel(LensModel):
     def unproject_components(self, u, v, ops=NUMPY):
         if self.symmetric:
             return self._table.unproject_components(u, v, ops)
+        if ops is not NUMPY and self.render_table_px > 0:
+            return self.table_pixels(u, v, ops)
         return self.trace_pixels(u, v, ops)
+
+    # --- decentred lenses in a render: an optional table of their corrections -----------------------
+    def _build_draw_table(self):
+        """Catmull-Rom (bicubic) tables, on a uniform pixel grid of spacing render_table_px, of the
+        full-trace ray minus the nominal lens's tabulated ray (origin and direction: small and
+        smooth; the origin correction is normal to the ray, both origins being the points nearest
+        the nominal pupil point), and of the cells whose 16 nodes the full trace reaches (nodes
+        past the reach are filled from their nearest valid one)."""
+        from scipy import ndimage
+
+        h = self.render_table_px
+        R = self._table.rho_end + 3.0 * h
+        n = int(math.ceil(2.0 * R / h)) + 1
+        ku = self.center[0] - R + h * np.arange(n)
+        kv = self.center[1] - R + h * np.arange(n)
+        U, V = np.meshgrid(ku, kv)
+        full = self.trace_pixels(U.ravel(), V.ravel(), NUMPY, ignore_circle=True)
+        nom = self._table.unproject_components(U.ravel(), V.ravel())
+        ok = np.asarray(full[6]).reshape(n, n)
+        if not ok.any():
+            raise LensFileError("render_table_px: no node of the table could be traced")
+        near = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
+        tabs = []
+        for k in range(6):
+            c = (np.asarray(full[k]) - np.asarray(nom[k])).reshape(n, n)
+            tabs.append(np.ascontiguousarray(c[near[0], near[1]].ravel()))
+        # cell (i, j) uses nodes i-1..i+2, j-1..j+2: all traced?
+        held = ndimage.minimum_filter(ok.astype(np.uint8), size=4, origin=(-1, -1), mode="constant", cval=0) > 0
+        self._draw_tab = {"h": h, "n": n, "ku": ku, "kv": kv, "corr": tabs, "held": held.ravel().astype(np.float64)}
+
+    def table_pixels(self, u, v, ops=NUMPY):
+        """Chief rays from the nominal table plus the tabulated correction of this prescription
+        (render_table_px > 0; error measured in tests/test_traced.py)."""
+        if self._draw_tab is None:
+            self._build_draw_table()
+        t = self._draw_tab
+        inv, n = 1.0 / t["h"], t["n"]
+        # cell [i, i+1] with its neighbours i-1, i+2 inside the grid: i in [1, n-3]
+        i = ops.uniform_interval(u, float(t["ku"][1]), inv, n - 2) + 1
+        j = ops.uniform_interval(v, float(t["kv"][1]), inv, n - 2) + 1
+        a = (u - ops.gather(t["ku"], i)) * inv
+        b = (v - ops.gather(t["kv"], j)) * inv
+
+        def weights(x):   # Catmull-Rom, nodes -1, 0, 1, 2
+            x2 = x * x
+            x3 = x2 * x
+            return (0.5 * (-x3 + 2.0 * x2 - x), 0.5 * (3.0 * x3 - 5.0 * x2) + 1.0,
+                    0.5 * (-3.0 * x3 + 4.0 * x2 + x), 0.5 * (x3 - x2))
+
+        wa, wb = weights(a), weights(b)
+        base = (j - 1) * n + (i - 1)             # node (i-1, j-1): unsigned offsets from there
+        idx = [[base + (dj * n + di) for di in range(4)] for dj in range(4)]
+
+        def bicubic(tab):
+            acc = None
+            for dj in range(4):
+                row = (ops.gather(tab, idx[dj][0]) * wa[0] + ops.gather(tab, idx[dj][1]) * wa[1]
+                       + ops.gather(tab, idx[dj][2]) * wa[2] + ops.gather(tab, idx[dj][3]) * wa[3])
+                acc = row * wb[dj] if acc is None else acc + row * wb[dj]
+            return acc
+
+        nom = self._table.unproject_components(u, v, ops)
+        o = [nom[k] + bicubic(t["corr"][k]) for k in range(3)]
+        d = [nom[3 + k] + bicubic(t["corr"][3 + k]) for k in range(3)]
+        inv_n = 1.0 / ops.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        d = [x * inv_n for x in d]
+        held = ops.gather(t["held"], base + (n + 1)) > 0.5
+        inside = d[2] >= math.cos(math.radians(self.max_zenith_deg))
+        in_grid = (a >= 0.0) & (a <= 1.0) & (b >= 0.0) & (b <= 1.0)
+        return o[0], o[1], o[2], d[0], d[1], d[2], held & inside & in_grid
 
     def _w_guess(self, xs, ys, ops):
         g = self._g(ops.sqrt(xs * xs + ys * ys), ops)
         return g * xs, g * ys
 
-    def trace_pixels(self, u, v, ops=NUMPY, iters=None):
+    def trace_pixels(self, u, v, ops=NUMPY, iters=None, ignore_circle=False):
         """Chief rays of pixels by the full trace (any prescription), camera frame."""
         sysm = self.system
         p = float(self.pitch)
@@ -300,7 +376,7 @@ class TracedModel(LensModel):
         zref = self._table._zo(rho, ops)
         s = d[0] * (0.0 - o[0]) + d[1] * (0.0 - o[1]) + d[2] * (zref - o[2])
         ox, oy, oz = o[0] + s * d[0], o[1] + s * d[1], o[2] + s * d[2]
-        inside = d[2] >= math.cos(math.radians(self.max_zenith_deg))
+        inside = True if ignore_circle else d[2] >= math.cos(math.radians(self.max_zenith_deg))
         return ox, oy, oz, d[0], d[1], d[2], conv & ok_o & inside
 
     # --- project --------------------------------------------------------------------------------
@@ -428,7 +504,7 @@ class TracedModel(LensModel):
         s = float(s)
         size, center, name = self._scaled_frame(s)
         return type(self)(size, center, self.max_zenith_deg, self.prescription, self.pitch / s, self.image_plane_shift_mm,
-                          self.sampling, self.f_number, self.focus_mm, self.clip, name)
+                          self.sampling, self.f_number, self.focus_mm, self.clip, name, render_table_px=self.render_table_px)
 
     # the lens-file schema (SPEC 3.1): the model's own keys
     @classmethod
@@ -513,7 +589,8 @@ def from_lens_dict(size, center, tab: dict, source: str, max_zenith_deg, name=""
     if not isinstance(sampling, str):
         raise LensFileError(f"traced.sampling must be a string, got {sampling!r}")
     return TracedModel(size, center, max_zenith_deg, presc, tab["pixel_pitch_mm"], tab.get("image_plane_shift_mm", 0.0),
-                       sampling, tab.get("f_number"), tab.get("focus_mm"), clip, name=name, fit=fit, check=check)
+                       sampling, tab.get("f_number"), tab.get("focus_mm"), clip, name=name, fit=fit, check=check,
+                       render_table_px=tab.get("render_table_px", 0.0))
 
 
 def to_lens_dict(m: TracedModel) -> dict:
@@ -529,6 +606,8 @@ def to_lens_dict(m: TracedModel) -> dict:
         tab["focus_mm"] = m.focus_mm
     if m.clip:
         tab["clip_semi_diameters"] = True
+    if m.render_table_px:
+        tab["render_table_px"] = m.render_table_px
     return {"center": m.center.tolist(), "traced": tab}
 
 
@@ -557,7 +636,7 @@ def with_prescription(m: TracedModel, presc: Prescription, name=None, max_zenith
     """The same lens file settings with another prescription (e.g. a tolerance draw)."""
     return TracedModel(m.image_size, m.center, m.max_zenith_deg if max_zenith_deg is None else max_zenith_deg, presc,
                        m.pitch, m.image_plane_shift_mm, m.sampling, m.f_number, m.focus_mm, m.clip,
-                       name=m.name if name is None else name, check=check)
+                       name=m.name if name is None else name, check=check, render_table_px=m.render_table_px)
 
 
 __all__ = ["TracedModel", "from_lens_dict", "to_lens_dict", "with_prescription", "resolve_prescription", "replace"]

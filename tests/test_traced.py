@@ -339,6 +339,33 @@ def test_numpy_and_drjit_rays_agree(lens, drawn, rng):
             assert dd < 1e-5 and do < 2e-5 * scale, (dd, do)
 
 
+def test_render_table_of_a_draw_equals_its_full_trace(draw, rng):
+    """render_table_px (a decentred lens in a render): the nominal lens's table plus a bicubic
+    table of the draw's corrections on a 4 px grid, against the full trace of every pixel:
+    the pixels where the full-trace model projects points of the tabulated rays at 100 mm, 1 m and
+    10 m stay within 1e-4 px (measured 4.4e-5 at 512 px, 5.6e-6 at 1024); Dr.Jit runs the
+    same table (float64 to 1e-12, float32 to 1e-6), and the key round-trips through lens files."""
+    mi = pytest.importorskip("mitsuba")
+    dr = pytest.importorskip("drjit")
+    m = TracedModel((512, 512), None, 110.0, draw, 0.046, render_table_px=4.0)
+    q = disc_pixels(m._table, 4000, rng, 0.999)
+    tq = m.table_pixels(q[:, 0], q[:, 1])
+    fq = m.trace_pixels(q[:, 0], q[:, 1])
+    np.testing.assert_array_equal(tq[6], fq[6])
+    o, d = np.stack(tq[:3], -1), np.stack(tq[3:6], -1)
+    for dist in (100.0, 1000.0, 1e4):
+        q2, ok = m.project(o + dist * d)
+        assert ok[tq[6]].all()
+        assert np.max(np.abs(q2 - q)[tq[6]]) < 1e-4, dist
+    mi.set_variant("llvm_ad_rgb")
+    for (F, U), tol in (((dr.llvm.ad.Float64, dr.llvm.ad.UInt32), 1e-12), ((mi.Float, mi.UInt32), 1e-6)):
+        got = _jit_rays(m, q, F, U)
+        both = got[6] & tq[6]
+        assert np.mean(got[6] == tq[6]) > 0.999
+        assert np.max(np.abs(np.stack(got[3:6], -1) - d)[both]) < tol
+    assert lm.loads(lm.dumps(m)).render_table_px == 4.0
+
+
 # --- optiland: an independent tracer ---------------------------------------------------------------------
 
 def optiland_optic(sysm):
