@@ -31,7 +31,7 @@ STAGES = {
     "calibrate": ("calib.cli", "fit a lens model to a corners table"),
     "compare": ("reports.compare", "compare a calibration with its truth lens (SPEC 7)"),
     "bench": ("harness.bench", "render -> detect -> calibrate -> compare -> report"),
-    "ablate": (("harness.sweep.cli", "harness.ablate"), "parameter sweeps (pupil shift, order, noise)"),
+    "ablate": ("harness.sweep.cli", "parameter sweeps (pupil shift, order, noise)"),
     "crossval": ("harness.crossval_cli", "cross-validate a calibration: fold fits' difference against its prediction"),
     "report": ("harness.realset_cli", "real-set report: residuals, uncertainty maps, cross-validation, panorama"),
 }
