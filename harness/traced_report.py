@@ -43,6 +43,20 @@ def facts_text(m) -> str:
         lines.append(f"  {th:9.2f}   {f['image_height_mm'][i]:10.5f}   {f['f_theta_mm'][i]:10.5f}   "
                      f"{f['image_height_mm'][i] / m.pitch:8.2f}   {f['pupil_z_mm'][i]:10.4f}   {shift:8.4f}   "
                      f"({f['caustic_x_mm'][i]:8.3f}, {f['caustic_z_mm'][i]:7.3f})")
+    if not pr.symmetric:
+        q, ok = m.project(np.array([[0.0, 0.0, 1e7]]))
+        if ok[0]:
+            lines.append(f"  this draw: the boresight (+z, 10 km) lands at ({q[0, 0]:.3f}, {q[0, 1]:.3f}) px "
+                         f"(centre {m.center[0]:g}, {m.center[1]:g})")
+        rng = np.random.default_rng(0)
+        rho = m._table.rho_max * 0.995 * np.sqrt(rng.uniform(0, 1, 4000))
+        phi = rng.uniform(0, 2 * np.pi, rho.size)
+        qq = m.center + np.stack([rho * np.cos(phi), rho * np.sin(phi)], -1)
+        a, b = m._table.unproject(qq), m.unproject(qq)
+        ang = np.linalg.norm(np.cross(a.direction, b.direction), axis=-1)
+        dev = np.degrees(ang) / m._table.ifov(rho)
+        lines.append(f"  its chief rays differ from the nominal design's by {np.median(dev):.3f} px (median), "
+                     f"{np.max(dev[b.valid]):.3f} px (max) in direction over the field")
     return "\n".join(lines)
 
 

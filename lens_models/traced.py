@@ -1,5 +1,22 @@
 """traced: a real lens design traced ray by ray, its chief rays as the truth (SPEC 3.1, issue 15).
 
+Lens file ([traced] table; SPEC 3.1's keys plus three this module adds):
+
+    prescription = "nikkor_6mm_f2.8.toml"   # absolute, or relative to the lens file (prescription.py)
+    prescription_sha256 = "..."             # written on save; a changed prescription is refused on load
+    pixel_pitch_mm = 0.0115
+    image_plane_shift_mm = 0.0              # from the paraxial focus, + away from the lens
+    sampling = "chief"                      # "aperture" is refused: not implemented yet
+    f_number = 2.8                          # accepted and kept (used by "aperture" sampling, later)
+    focus_mm = 2000.0                       # object distance from the entrance pupil in focus: sets
+                                            # the image plane by a paraxial solve (overrides the shift)
+    clip_semi_diameters = false             # true: chief rays clipped by the stored semi-diameters
+                                            # (the shared Nikkor's are a renderer's, not clear apertures:
+                                            # they clip beyond 76.5 deg, so false by default)
+    render_table_px = 0.0                   # decentred lenses in a render (Dr.Jit): 0 traces every ray
+                                            # in full; > 0 a bicubic table of their corrections with that
+                                            # node spacing (4: within 5e-5 px of the full trace)
+
 Camera frame (SPEC 3.1): origin on the axis at the paraxial entrance pupil, +z toward the
 object, +x toward increasing u. The lens frame of the prescription (z from the vertex of row 1
 toward the image) maps to it by a rotation of pi about x: x = X, y = -Y, z = z_pupil - Z. The
