@@ -36,8 +36,6 @@ def calibrate(corners, model, image_size, *, order=None, **options) -> CalibResu
     size = check_image_size(image_size)
     fit_family, default_order = pipeline(model)
     order = _check_order(model, default_order, order)
-    if opts.board_affine and model != "ocam":
-        raise CalibError(f"board_affine applies to the ocam model only, not {model}")
     table = check_corners(corners, size)
     obs = observations_from_table(table)
     fit = fit_family(obs, size, order, opts)

@@ -15,6 +15,7 @@ import lens_models as lm
 
 from .checks import CalibError, check_determined
 from .problem import BundleProblem, Observations
+from .pupil import fit_limit
 from .solver import covariance
 from common.tables import CORNER_COLUMNS, POSE_COLUMNS, read_corners, read_poses, write_table
 
@@ -109,6 +110,9 @@ def finalize(model_name, fit, obs, table, seconds, opts, res=None, free_intr=Non
         lens.fit["board"] = {"scale_y": float(1.0 + s), "shear": float(k), "std_scale_y": std.get("board_sy", 0.0),
                              "std_shear": std.get("board_shear", 0.0)}
     residuals = residuals_frame(table, obs, lens, res.residuals, Pc)
+    limit = fit_limit(residuals)        # residual against the detector's own sigma_px (when the table has it)
+    if limit is not None:
+        lens.fit["fit_limit"] = limit
     return CalibResult(lens, poses_frame(obs, prob, res.x), residuals, std, cov, names, fit.stages)
 
 

@@ -10,6 +10,7 @@ import calib
 import lens_models as lm
 from calib.gauge import gauge_fixed
 from calib.synthetic import corners_for, generate_poses, synthetic_set
+from common.tables import board_to_camera
 from lens_models.examples import example_lens
 
 SMALL_PINHOLE = dict(zenith_deg=(0, 35), distance_mm=(1500, 4000))
@@ -26,14 +27,18 @@ def _ame_truth():
                        b.max_zenith_deg, name="ame_truth")
 
 
+def _searched(m, res):
+    """The model's parameters, then the configuration values the calibrator searched (AME's rho_s)."""
+    return np.append(m.params, [v for k, v in m.config().items() if k in res.param_names])
+
+
 def _fitted_vector(res):
-    p = res.lens.params
-    return np.append(p, res.lens.rho_s) if "rho_s" in res.param_names else p
+    return _searched(res.lens, res)
 
 
 def _truth_vector(truth, res):
-    t = gauge_fixed(truth) if truth.model_name in ("ocam", "ame") else truth
-    return np.append(t.params, t.rho_s) if "rho_s" in res.param_names else t.params
+    """The truth in the calibrators' affine gauge (calib.gauge) where the model has an affine."""
+    return _searched(gauge_fixed(truth) if "affine" in truth.param_groups() else truth, res)
 
 
 # --- perfect corners -------------------------------------------------------------------------
@@ -56,6 +61,36 @@ def test_perfect_corners_recover_every_parameter(name):
     fit, ref = _fitted_vector(res), _truth_vector(truth, res)
     scale = np.where(ref != 0, np.abs(ref), 1.0)
     rel = np.abs(fit - ref) / scale
+    worst = int(np.argmax(rel))
+    assert rel.max() < 1e-6, f"{res.param_names[worst]}: fit {fit[worst]!r}, truth {ref[worst]!r}"
+
+
+def _printed(truth, poses, corners, s=0.002, k=-0.003):
+    """Perfect corners of the truth for a board printed with Y scale 1 + s and shear k (calib.problem)."""
+    printed = corners.assign(X=corners["X"] + k * corners["Y"], Y=(1 + s) * corners["Y"])
+    q, ok = truth.project(board_to_camera(poses, printed))
+    assert ok.all()
+    return corners.assign(u=q[:, 0], v=q[:, 1]).drop(columns="zenith_deg")
+
+
+@pytest.mark.parametrize("name", ["ame", "kb", "pinhole"])       # ocam: tests/test_calib_real.py
+def test_board_affine_recovers_a_sheared_target_exactly(name):
+    """The board's Y scale and shear, shared by all views, fitted beside every family's intrinsics:
+    perfect corners of a board printed sheared give back the truth and both board terms exactly,
+    while the plain fit stays far above the exact-recovery bound (1e-6 px): nothing absorbs them."""
+    make, count, kw = CASES[name]
+    truth = make()
+    poses, corners = synthetic_set(truth, count, 11, **kw)
+    s, k = 0.002, -0.003
+    corners = _printed(truth, poses, corners, s, k)
+    opts = {"nested": False} if name == "ame" else {}
+    plain = calib.calibrate(corners, name, truth.image_size, **opts)
+    res = calib.calibrate(corners, name, truth.image_size, board_affine=True, **opts)
+    assert plain.fit["rms_coord"] > 1e-3
+    assert res.fit["converged"] and res.fit["rms_coord"] < 1e-6
+    assert abs(res.fit["board"]["scale_y"] - (1 + s)) < 1e-9 and abs(res.fit["board"]["shear"] - k) < 1e-9
+    fit, ref = _fitted_vector(res), _truth_vector(truth, res)
+    rel = np.abs(fit - ref) / np.where(ref != 0, np.abs(ref), 1.0)
     worst = int(np.argmax(rel))
     assert rel.max() < 1e-6, f"{res.param_names[worst]}: fit {fit[worst]!r}, truth {ref[worst]!r}"
 

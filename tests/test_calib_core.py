@@ -133,3 +133,18 @@ def test_robust_loss_resists_outliers():
     z = lambda r: np.abs(r.lens.params[:4] - truth.params[:4]) / std  # noqa: E731  (errors in reported stds)
     assert robust.fit["converged"] and robust.fit["loss"] == "huber"
     assert z(robust).max() < 3 and z(plain).max() > 5
+
+
+def test_fit_records_the_detector_sigma_beside_its_residual(good_corners, tmp_path):
+    """A corners table with the detector's own sigma_px per corner (SPEC 5): [fit] records the residual
+    RMS per coordinate beside their median, the two numbers a model-adequacy verdict compares
+    (calib.pupil.fit_limit), in the result file too."""
+    c = good_corners.assign(sigma_px=np.random.default_rng(4).uniform(0.01, 0.05, len(good_corners)))
+    res = calib.calibrate(c, "ocam", (512, 512))
+    lim = res.fit["fit_limit"]
+    assert lim["detector_sigma_px"] == pytest.approx(float(np.median(c["sigma_px"])), rel=1e-12)
+    assert lim["rms_coord_px"] == pytest.approx(res.fit["rms_coord"], rel=1e-9)    # the solver's own residual
+    assert lim["ratio"] == pytest.approx(lim["rms_coord_px"] / lim["detector_sigma_px"], rel=1e-12)
+    calib.write_result(res, tmp_path / "R.toml")
+    assert lm.load(tmp_path / "R.toml").fit["fit_limit"]["detector_sigma_px"] == lim["detector_sigma_px"]
+    assert "fit_limit" not in calib.calibrate(good_corners, "ocam", (512, 512)).fit

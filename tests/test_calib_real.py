@@ -126,8 +126,6 @@ def test_board_affine_recovers_a_sheared_target_exactly():
     ref = gauge_fixed(truth).params
     rel = np.abs(res.lens.params - ref) / np.where(ref != 0, np.abs(ref), 1.0)
     assert rel.max() < 1e-6, res.lens.param_names[int(np.argmax(rel))]
-    with pytest.raises(calib.CalibError, match="board_affine"):
-        calib.calibrate(corners, "kb", truth.image_size, board_affine=True)
 
 
 def test_fisheye2_central_fit(shared):

@@ -48,6 +48,7 @@ def test_ame_rho_s_reaches_truth_and_noise_on_a_far_minimum():
     f = res.fit
     N = 2 * f["n_points"]
     assert abs(f["rho_s"] - truth.rho_s) < 2.0
+    assert f["rho_s_at_bound"] is False and "rho_s_bound" not in f
     assert f["rms_coord"] < 1.1 * noise * np.sqrt(1 - f["n_params"] / N)
     assert len(f["rho_s_curve"]["rho_s"]) >= Options().rho_s_grid
 
@@ -106,3 +107,20 @@ def test_ame_order_4_on_far_boards_reaches_the_noise():
     _, corners = synthetic_set(truth, 24, seed, noise_px=noise, distance_mm=(1500.0, 3500.0))
     f = calib.calibrate(corners, "ame", truth.image_size, order=4, rho_s=truth.rho_s, nested=False).fit
     assert f["rms_coord"] < 1.1 * noise * np.sqrt(1 - f["n_params"] / (2 * f["n_points"]))
+
+
+def test_rho_s_on_its_search_bound_is_recorded(tmp_path):
+    """Boards beyond 95 deg only: the truth's rho_s (82.6 deg) lies below the search range (its grid
+    spans corner radii), so the search ends on the range's lower end: a bound, not an optimum, and
+    the result says so (issue 14)."""
+    b = lm.resolve("pancam_strong@0.25")
+    truth = lm.AmeModel(b.image_size, b.center, b.affine, b.poly, b.rho_s, b.hh, 0.0, b.b2, b.c2, b.max_zenith_deg)
+    _, corners = synthetic_set(truth, 16, 5, mode="near_far", zenith_deg=(95.0, 135.0))
+    res = calib.calibrate(corners, "ame", truth.image_size, nested=False, rho_s_grid=5)
+    f = res.fit
+    lo, hi = f["rho_s_search_range"]
+    assert truth.rho_s < lo < hi
+    assert f["rho_s_at_bound"] is True and f["rho_s"] == f["rho_s_bound"] == lo
+    calib.write_result(res, tmp_path / "R.toml")
+    back = lm.load(tmp_path / "R.toml").fit
+    assert back["rho_s_at_bound"] is True and back["rho_s_bound"] == lo

@@ -91,8 +91,8 @@ def fit(obs, image_size, order, opts) -> Fit:
     rs, rms = full.curve()
     fit.extra.update(rho_s=float(res.x[P]) if searched else rho_s, rho_s_curve={"rho_s": rs, "rms_coord": rms},
                      rho_edge=full.rho_edge, central=central)
-    if searched:
-        fit.extra["rho_s_search_bounds"] = (float(grid[0]), float(grid[-1]))
+    if searched:                    # the search range: a rho_s on its end is a bound, not an optimum
+        fit.extra["rho_s_search_range"] = (float(grid[0]), float(grid[-1]))
     if opts.nested and opts.pupil:
         # the same fit with b2 = c2 = 0 held, from the full solution: rho_s free again (when the
         # hh extension still depends on it), so the full model nests it exactly and the F-test
@@ -206,6 +206,12 @@ def finish(result, fit, obs, table, opts):
     f["rho_s"] = float(ex["rho_s"])
     f["rho_s_search"] = "fixed" if opts.rho_s is not None else "every grid point a warm-started joint fit, Brent in the best grid cell, then joint LM with rho_s free"
     f["rho_s_curve"] = dict(ex["rho_s_curve"])
+    if "rho_s_search_range" in ex:
+        lo, hi = ex["rho_s_search_range"]
+        f["rho_s_search_range"] = [lo, hi]
+        f["rho_s_at_bound"] = bool(f["rho_s"] <= lo or f["rho_s"] >= hi)
+        if f["rho_s_at_bound"]:
+            f["rho_s_bound"] = lo if f["rho_s"] <= lo else hi
     central = ex["central"]
     result.central = finalize("ocam", central, obs, table, 0.0, opts)
     f["central_rms_coord"] = result.central.fit["rms_coord"]
