@@ -386,7 +386,7 @@ def optiland_optic(sysm):
                       radius=np.inf if s.radius == 0 else s.radius, conic=s.conic, is_stop=s.kind == "stop",
                       material="air" if s.nd == 1.0 else IdealMaterial(s.nd))
             if s.asphere:
-                kw.update(surface_type="even_asphere", coefficients=[0.0] + list(s.asphere))
+                kw.update(surface_type="even_asphere", coefficients=[0.0] + list(s.asphere), tol=1e-13, max_iter=500)
             op.add_surface(**kw)
         rx, ry, rz = Rotation.from_matrix(Rs).as_euler("xyz")
         op.add_surface(index=len(sysm.presc.surfaces) + 1, x=float(Ts[0]), y=float(Ts[1]), z=float(Ts[2]),
@@ -427,7 +427,8 @@ def test_optiland_traces_the_same_rays(which, presc, lens, drawn, rng):
     """optiland 0.6.3 (test-only dependency) traces given rays surface by surface; its field
     launcher returns NaN at 110 deg, so the rays are handed over: the object-space chief rays
     from 0 to 110 deg (several azimuths). Points on every surface and the image within 1e-6 mm,
-    directions within 1e-9 rad (measured: 2e-12 mm, 4e-14). The draw's placement goes over as
+    directions within 1e-9 rad (measured: 2e-12 mm, 4e-14; optiland's asphere Newton is given
+    tol 1e-13: at its default 1e-10 its hits lie 7e-7 mm off its own surface). The draw's placement goes over as
     each surface's absolute frame (x, y, z, rx, ry, rz), so optiland checks the tracing in tilted
     frames and our rotation convention against its own; the group-pivot composition is
     prescription.frames (checked in test_group_placement_is_rigid)."""
