@@ -113,9 +113,14 @@ def run(args) -> int:
     cv = crossval(corners, args.model, tuple(args.image_size), folds=args.folds, distances_mm=distances,
                   seed=args.seed, bin_deg=args.bin_deg, **opts)
     files = write_crossval(cv, args.out, _title(args))
-    _print_table(cv.table, args.quiet)
+    table = cv.table
+    if not any(p.rigid for p in cv.pairs):      # a rotation alone: every distance gives the same rows
+        table = table[table["distance_mm"] == table["distance_mm"].iloc[-1]]
+        if not args.quiet:
+            print("central pair: the frame change is a rotation, the same at every distance")
+    _print_table(table, args.quiet)
     if not args.quiet:
-        for lab, v in crossval_verdict(cv.table).items():
+        for lab, v in crossval_verdict(table).items():
             print(f"{_title(args)} at {lab}: {v['bins_above_band']} of {v['bins']} bins above the predicted band, "
                   f"median ratio {v['ratio_p50_median']:.2f}: {'consistent' if v['consistent'] else 'NOT consistent'}")
         print(f"-> {Path(args.out) / 'crossval.csv'} ({len(files)} files)")

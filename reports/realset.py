@@ -380,6 +380,8 @@ def write_report(result, corners, out_dir, crossval=None, image=None, image_pose
     md += ["## Residuals", "", _table_md(residual_bins(result.residuals), ["zenith_lo_deg", "zenith_hi_deg", "n", "rms_coord_px"]),
            "", "![](residuals_vs_zenith.png)", "![](residuals_sensor.png)", "![](residuals_per_view.png)", ""]
     md += ["## Projection uncertainty (1 sigma, worst direction, poses marginalised)", ""]
+    if bool(result.lens.central):
+        md += ["A central model: the implied frame change is a rotation, so 1 m and infinity coincide.", ""]
     for lab, s in unc.items():
         md.append(f"- at {lab}: median {s['sigma_p50_px']:.3g} px, p95 {s['sigma_p95_px']:.3g}, max {s['sigma_max_px']:.3g}"
                   f" (uncertainty_{lab}.csv)")
