@@ -100,7 +100,10 @@ def write_crossval(cv, out_dir, title="") -> list[Path]:
         files.append(_heatmap(p.q, d, cv.fits[p.a].lens.image_size,
                               f"{title} fold {p.a + 1} vs {p.b + 1}: projection difference {what}",
                               "|difference| (px)", out / f"crossval_map_{lab}.png"))
-    files.append(plot_crossval_zenith(cv.table, out / "crossval_vs_zenith.png", title))
+    table = cv.table
+    if not any(p.rigid for p in cv.pairs):       # a rotation alone: every distance gives the same curve
+        table = table[table["distance_mm"] == table["distance_mm"].iloc[-1]]
+    files.append(plot_crossval_zenith(table, out / "crossval_vs_zenith.png", title))
     return files
 
 
