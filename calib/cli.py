@@ -16,6 +16,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from .api import calibrate
 from .checks import MODELS
 from .pupil import fit_limit, fit_limit_text
@@ -64,7 +66,27 @@ def run(args) -> int:
     if "verdict" in f:
         print(f["verdict"])
     sys.stdout.flush()
+    warn = centre_warning(result.lens, tuple(args.image_size))
+    if warn:
+        print(f"hhcal calibrate: warning: {warn}", file=sys.stderr)
     return 0
+
+
+CENTRE_OFF = 0.1     # a lens centre this far (fraction of the shorter side) from the image's is implausible
+
+
+def centre_warning(lens, image_size) -> str | None:
+    """A line when the fitted centre sits implausibly far from the declared image's centre
+    (the usual sign of a wrong --image-size), else None."""
+    c = getattr(lens, "center", None)
+    if c is None:
+        return None
+    w, h = image_size
+    off = float(np.hypot(c[0] - (w - 1) / 2, c[1] - (h - 1) / 2))
+    if off <= CENTRE_OFF * min(w, h):
+        return None
+    return (f"the fitted centre ({c[0]:.1f}, {c[1]:.1f}) lies {off:.0f} px from the centre of the declared "
+            f"{w}x{h} image ({100 * off / min(w, h):.0f}% of its shorter side): is --image-size right?")
 
 
 def write_result_together(result, out: Path) -> None:

@@ -11,6 +11,17 @@ orthonormality gives r31, r32 up to a sign; the other two rows are then linear i
 polynomial a0, a2..aN (a1 = 0, as OCamCalib) shared by all views and one t3 per view.
 The distortion centre is found by a coarse-to-fine grid search on the linear solution's
 angular error. Everything is vectorised over views (batched 6x6 eigenproblems).
+
+The search starts from two places: the declared image's centre and a centre computed from the
+corners alone (radial_center), so that a wrong but plausible --image-size cannot steer it: with
+a few large boards the linear error has a pit only ~10 px wide at the true centre, ringed by
+errors above a broad false valley, and a grid started 20 px away misses it (issue 20: 550 px
+declared for a 512 px image gave a converged fit 150 px off). The corners-only centre is the
+common point of every view's radial lines (Hartley and Kang 2007, "Parameter-free radial
+distortion correction with center of distortion estimation"): each view's pixels u and board
+points X obey u^T F X = 0 with F = [e]_x H, and e^T F = 0. It is accurate where that pit is
+narrow (large boards) and poor with small boards, where the search from the image centre does
+well; the candidate with the smaller linear error wins.
 """
 from __future__ import annotations
 
@@ -148,19 +159,65 @@ def linear_init(view, Xb, uv, center, order, K, sign=None) -> CentralInit | None
     return CentralInit(np.asarray(center, float), poly, matrix_to_rodrigues(R), tv, err, sign)
 
 
-def search_center(view, Xb, uv, image_size, order, K, levels=4, grid=5, window=0.1) -> CentralInit | None:
-    """Coarse-to-fine grid search of the distortion centre on the linear solution's angular error."""
-    w, h = image_size
-    c0 = np.array([(w - 1) / 2, (h - 1) / 2])
-    half = window * np.array([w, h])
-    best = linear_init(view, Xb, uv, c0, order, K)
+def _normaliser(p) -> np.ndarray:
+    """Hartley's similarity: centroid to 0, mean distance sqrt(2)."""
+    m = p.mean(axis=0)
+    d = np.sqrt(((p - m) ** 2).sum(axis=1)).mean()
+    s = np.sqrt(2) / d if d > 0 else 1.0
+    return np.array([[s, 0, -s * m[0]], [0, s, -s * m[1]], [0, 0, 1.0]])
+
+
+def radial_center(view, Xb, uv, K, min_points=12) -> np.ndarray | None:
+    """The distortion centre from the corners alone: the common left null vector of the views'
+    radial fundamental matrices (see the module docstring); None when fewer than two views
+    have min_points corners or the centre is at infinity."""
+    rows = []
+    for k in range(K):
+        sel = view == k
+        n = int(sel.sum())
+        if n < min_points:
+            continue
+        Tu, Tx = _normaliser(uv[sel]), _normaliser(Xb[sel, :2])
+        u = np.column_stack([uv[sel], np.ones(n)]) @ Tu.T
+        X = np.column_stack([Xb[sel, :2], np.ones(n)]) @ Tx.T
+        _, _, Vt = np.linalg.svd((u[:, :, None] * X[:, None, :]).reshape(n, 9), full_matrices=False)
+        F = Tu.T @ Vt[-1].reshape(3, 3) @ Tx
+        rows.append(F.T / np.linalg.norm(F))
+    if len(rows) < 2:
+        return None
+    _, _, Vt = np.linalg.svd(np.vstack(rows))
+    e = Vt[-1]
+    if not np.all(np.isfinite(e)) or abs(e[2]) < 1e-12 * np.abs(e).max():
+        return None
+    return e[:2] / e[2]
+
+
+def _grid_search(view, Xb, uv, start, half, order, K, levels, grid) -> CentralInit | None:
+    best = linear_init(view, Xb, uv, start, order, K)
+    offs = np.linspace(-1, 1, grid)
     for _ in range(levels):
-        base = best.center if best is not None else c0
-        offs = np.linspace(-1, 1, grid)
+        base = best.center if best is not None else start
         for ox in offs:
             for oy in offs:
                 cand = linear_init(view, Xb, uv, base + half * (ox, oy), order, K)
                 if cand is not None and (best is None or cand.error_rad < best.error_rad):
                     best = cand
         half = half * 2.0 / (grid - 1)
+    return best
+
+
+def search_center(view, Xb, uv, image_size, order, K, levels=4, grid=5, window=0.1) -> CentralInit | None:
+    """Coarse-to-fine grid search of the distortion centre on the linear solution's angular error,
+    from the image centre and from the corners' own radial centre; the smaller error wins."""
+    w, h = image_size
+    c0 = np.array([(w - 1) / 2, (h - 1) / 2])
+    half = window * np.array([w, h])
+    best = _grid_search(view, Xb, uv, c0, half, order, K, levels, grid)
+    rc = radial_center(view, Xb, uv, K)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    if rc is not None and np.all(np.abs(rc - (lo + hi) / 2) <= (hi - lo)):     # near the corners' extent
+        # where it matters the radial centre sits within a few px of the truth: a small local search
+        cand = _grid_search(view, Xb, uv, rc, half / 5, order, K, 3, 3)
+        if cand is not None and (best is None or cand.error_rad < best.error_rad):
+            best = cand
     return best

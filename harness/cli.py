@@ -97,6 +97,16 @@ OUTPUTS = {
 }
 
 
+def check_dataset_inputs(inputs) -> None:
+    """A data set given as an input is verified against its manifest before the stage reads any
+    of it (blind detection reads only its images, yet a damaged one must be refused, by name)."""
+    from harness.dataset import looks_like_dataset, verify_dataset
+
+    for p in inputs:
+        if isinstance(p, (str, Path)) and looks_like_dataset(p):
+            verify_dataset(p)
+
+
 def check_outputs(command: str, args) -> None:
     from common.outputs import check_name, check_output_dir, check_output_files
 
@@ -105,6 +115,7 @@ def check_outputs(command: str, args) -> None:
         return
     get = lambda k: k(args) if callable(k) else getattr(args, k, None)  # noqa: E731
     inputs = [get(k) for k in spec.get("inputs", ())]
+    check_dataset_inputs(inputs)
     check_output_files([get(k) for k in spec.get("files", ())], inputs)
     for k in spec.get("dirs", ()):
         check_output_dir(get(k), inputs)

@@ -131,10 +131,8 @@ def verify_files(path, manifest: dict, needed=()) -> None:
                                "set again)")
 
 
-def load_dataset(path) -> Dataset:
-    """Open a complete data set folder (SPEC 5); images are the EXRs, in pose order."""
-    from common.tables import read_corners, read_poses
-
+def read_manifest(path) -> dict:
+    """The manifest of a complete data set folder, or DatasetError with one line."""
     path = Path(path)
     if not path.is_dir():
         raise DatasetError(f"{path}: no such data set folder")
@@ -147,8 +145,32 @@ def load_dataset(path) -> Dataset:
         raise DatasetError(f"{man_path}: unreadable manifest ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != "hhcal-dataset":
         raise DatasetError(f"{man_path}: not an hhcal data set manifest")
+    return manifest
+
+
+def verify_dataset(path, needed=()) -> dict:
+    """Check a data set before any of it is used: its manifest, and every file it lists against
+    the hash the render wrote (needed: files that must be listed). Returns the manifest."""
+    manifest = read_manifest(path)
+    verify_files(path, manifest, needed)
+    return manifest
+
+
+def looks_like_dataset(path) -> bool:
+    """A folder with a render's manifest: what a stage must verify before it reads any of it. (A
+    folder of bare images with a scene.toml is a user's folder of images: blind detection reads it
+    as such.)"""
+    path = Path(path)
+    return path.is_dir() and (path / "manifest.json").exists()
+
+
+def load_dataset(path) -> Dataset:
+    """Open a complete data set folder (SPEC 5); images are the EXRs, in pose order."""
+    from common.tables import read_corners, read_poses
+
+    path = Path(path)
     tables = ["lens.toml", "scene.toml", "poses.csv", "truth.csv"]
-    verify_files(path, manifest, tables)
+    manifest = verify_dataset(path, tables)
     lens = lm.load(path / "lens.toml")
     scene = load_scene(path / "scene.toml")
     poses = read_poses(path / "poses.csv")

@@ -213,6 +213,39 @@ def test_render_refuses_to_overwrite_its_own_lens_and_scene(tmp_path, capsys):
     assert snapshot(d) == before
 
 
+# --- 3. a wrong image size cannot fool the centre ----------------------------------------------------
+
+def test_a_wrong_image_size_does_not_move_the_centre(tmp_path, capsys):
+    """Five large boards of an exact ocam lens with 0.2 px noise: whatever size is declared, the
+    centre lies within 4 sigma of the truth and the residual is the noise's (chi-square bound).
+    Before the corners' own radial centre joined the search, (W, 2H) gave a converged fit 541 px
+    off with 17.8 px RMS, and (2W, 2H) 440 px off."""
+    import calib
+    from calib.synthetic import synthetic_set
+    from common.tables import write_table
+    from lens_models.examples import example_lens
+
+    truth = example_lens("ocam")
+    W, H = truth.image_size
+    sigma = 0.2
+    _, corners = synthetic_set(truth, 5, 1, noise_px=sigma, distance_mm=(400.0, 700.0))
+    n = 2 * len(corners)
+    path = tmp_path / "c.csv"
+    write_table(corners, path)
+    fits = {(W, 2 * H): calib.calibrate(corners, "ocam", (W, 2 * H), progress=False).lens}
+    # the command line also says that the centre sits far from the declared image's centre
+    assert hhcal(["calibrate", str(path), "--model", "ocam", "--image-size", str(2 * W), str(2 * H),
+                  "--out", str(tmp_path / "r.toml"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "is --image-size right?" in err and len(err.strip().splitlines()) == 1, err
+    fits[(2 * W, 2 * H)] = calib.read_result(tmp_path / "r.toml")[0]
+    for size, lens in fits.items():
+        d = lens.center - truth.center
+        s = np.array([lens.fit["std"]["cx"], lens.fit["std"]["cy"]])
+        assert np.hypot(*(d / s)) < 4, (size, lens.center, s)
+        assert lens.fit["rms_coord"] < sigma * (1 + 4 / np.sqrt(2 * n)), (size, lens.fit["rms_coord"])
+
+
 # --- 4. one error path -----------------------------------------------------------------------------
 
 def test_os_errors_are_one_line_and_leave_nothing(tmp_path, capsys, ds, corners_csv):
