@@ -35,7 +35,9 @@ loads, saves, projects, calibrates, compares and reports with no edit anywhere e
 """
 from . import ocam, ame, kb, pinhole, raytable  # noqa: F401  (registers the models, in this order)
 from . import traced  # noqa: F401  (registers the traced truth lens)
+from . import axial  # noqa: F401  (registers the axial non-central model, issue 15 part 7)
 from .ame import AmeModel
+from .axial import AxialModel
 from .base import LensModel, Rays, model_class, point_zenith_deg, registered_models
 from .errors import HhcalError, LensFileError
 from .kb import KbModel
@@ -46,7 +48,7 @@ from .raytable import RayTableModel
 from .traced import TracedModel
 
 __all__ = [
-    "AmeModel", "KbModel", "OcamModel", "PinholeModel", "RayTableModel", "TracedModel", "LensModel", "Rays",
+    "AmeModel", "AxialModel", "KbModel", "OcamModel", "PinholeModel", "RayTableModel", "TracedModel", "LensModel", "Rays",
     "HhcalError", "LensFileError", "load", "loads", "save", "dumps", "builtin", "builtin_names", "resolve",
     "scale", "from_dict", "to_dict", "model_class", "registered_models", "point_zenith_deg",
 ]

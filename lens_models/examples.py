@@ -33,6 +33,10 @@ def example_lens(name: str):
         from .traced import example
 
         return example()
+    if name == "axial":
+        from .axial import example as axial_example
+
+        return axial_example()
     if name == "raytable":
         return raytable_from(builtin("pancam_strong").scaled(0.5), wobble_deg=0.05, name="example_raytable")
     raise KeyError(name)

@@ -14,7 +14,7 @@ CALIB = [n for n in MODELS if lm.model_class(n).calibratable]
 
 
 def test_registry_has_the_six_models():
-    assert set(MODELS) == {"ocam", "ame", "kb", "pinhole", "raytable", "traced"}
+    assert set(MODELS) == {"ocam", "ame", "kb", "pinhole", "raytable", "traced", "axial"}
 
 
 @pytest.mark.parametrize("name", MODELS)

@@ -3,6 +3,7 @@
 ocam     calib.fit.ocam      Scaramuzza / OCamCalib: linear init with centre search, joint LM
 ame      calib.fit.ame       Simioni et al. 2024 from the central fit, rho_s search (ame_search)
 pinhole  calib.fit.pinhole   Zhang's closed form, joint LM
+axial    calib.fit.axial     the central ocam fit, then the axial pupil z1..zK freed; nested test
 others   calib.fit.points    the model's own init_from_points on the central init's poses
                              (kb, or any new calibratable model that declares that hook)
 
@@ -12,10 +13,10 @@ from __future__ import annotations
 
 import lens_models as lm
 
-from . import ame, ocam, pinhole, points
+from . import ame, axial, ocam, pinhole, points
 from .stages import Fit, Options, refit_poses  # noqa: F401  (the names calib.api and tests import from here)
 
-_FAMILIES = {"ocam": ocam, "ame": ame, "pinhole": pinhole}
+_FAMILIES = {"ocam": ocam, "ame": ame, "pinhole": pinhole, "axial": axial}
 
 
 def pipeline(name: str):
