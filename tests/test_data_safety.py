@@ -151,6 +151,29 @@ def test_a_failed_render_leaves_nothing_and_keeps_the_previous_set(tmp_path, cap
     load_dataset(old)
 
 
+def test_a_killed_render_leaves_the_previous_set_and_is_redone(tmp_path):
+    old = tmp_path / "d"
+    hr.render_dataset(None, write_scene(tmp_path / "a.toml"), old, progress=False)
+    before = snapshot(old)
+    other = write_scene(tmp_path / "b.toml", seed=5, count=6, spp=16)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.Popen([sys.executable, "-m", "harness.cli", "render", "--scene", str(other), "--out", str(old),
+                          "--quiet"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(old.glob(".staging-*/images/pose_001.png")) and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    p.kill()
+    p.wait()
+    left = snapshot(old)
+    assert {k: v for k, v in left.items() if not k.startswith(".")} == before, "the killed render changed the data set"
+    assert any(k.startswith(".staging-") for k in left), "killed before it staged anything: the test saw nothing"
+    load_dataset(old)
+    hr.render_dataset(None, other, old, progress=False)          # the lock is free, the staging swept
+    assert json.loads((old / "manifest.json").read_text())["seed"] == 5
+    assert not list(old.glob(".staging-*")) and not (old / hr.LOCK).exists()
+    load_dataset(old)
+
+
 # --- 2. readers check what they read -------------------------------------------------------------
 
 @pytest.mark.parametrize("damage", ["truncated", "random"])
@@ -261,6 +284,9 @@ def test_os_errors_are_one_line_and_leave_nothing(tmp_path, capsys, ds, corners_
         (["render", "--scene", str(scene), "--out", str(a_file / "sub"), "--quiet"], "is a file"),
         (["calibrate", str(corners_csv), "--model", "ocam", "--image-size", "512", "512", "--out", str(folder),
           "--quiet"], "is a folder"),
+        (["bench", "--config", str(scene), "--out", str(a_file), "--quiet"], "is a file"),
+        (["ablate", "--sweep", str(ROOT / "scenes" / "ablation_ci.toml"), "--out", str(a_file), "--quiet"], "is a file"),
+        (["bench", "--config", str(scene), "--out", str(ds), "--quiet"], "is a data set"),
     ]
     for argv, why in cases:
         one_error_line(capsys, hhcal(argv), why)
