@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import pandas as pd
 import pytest
 
 import calib
@@ -51,7 +52,7 @@ def test_fisheye1_central_fit_converges_and_is_optimal_against_the_peer(shared, 
     corners = fisheye1
     res = calib.calibrate(corners, "ocam", size)
     f = res.fit
-    assert f["converged"] and corners["pose"].nunique() >= 12
+    assert f["converged"] and corners["pose"].nunique() == 15      # README: the board in 15/15 images
     peer = _peer_lens(shared, size)
     _, peer_resid = calib.fit_poses(peer, corners)
     ours_ssr = float(np.sum(res.residuals[["du", "dv"]].to_numpy() ** 2))
@@ -133,6 +134,7 @@ def test_fisheye2_central_fit(shared):
     res = calib.calibrate(corners, "ocam", (748, 480))
     print(f"\nFisheye2: {corners['pose'].nunique()} views, rms {res.fit['rms_point']:.4f} px per point, "
           f"{_per_image_mean(res.residuals):.4f} mean per image")
+    assert corners["pose"].nunique() == 16                              # README: the board in 16/16 images
     assert res.fit["converged"] and res.fit["rms_point"] < 0.3
 
 
@@ -182,18 +184,67 @@ def test_fisheye190_central_fit_centre_and_zenith(fisheye190):
           f"centre ({lens.center[0]:.2f}, {lens.center[1]:.2f}) +- ({res.std['cx']:.2f}, {res.std['cy']:.2f}), "
           f"image circle ({centre[0]:.2f}, {centre[1]:.2f}) r {radius:.1f}; outermost corner "
           f"{zmax:.2f} deg, rim {rim:.1f} deg")
-    assert res.fit["converged"] and corners["pose"].nunique() == 8
+    assert res.fit["converged"] and corners["pose"].nunique() == 8      # README: the board in 8/8 images
     assert 290 < radius < 298
     assert np.linalg.norm(lens.center - centre) < 2.0
-    assert 67.0 < zmax < 70.0
+    # the outermost corner's zenith against a peer: OpenCV's own fisheye calibration of the same corners
+    # (another model, another calibrator); 1 degree is 3 px at that radius (the circle's 95 degrees over
+    # 294 px), ten times the 0.3 px per point both fits leave
+    z_peer = _opencv_fisheye(corners, (752, 480))[1]
+    print(f"outermost corner: {zmax:.2f} deg here, {z_peer:.2f} deg under cv2.fisheye.calibrate")
+    assert abs(zmax - z_peer) < 1.0
+    assert zmax < 90.0          # what the docstring says: these boards do not reach the hyper-hemisphere
     assert 85.0 < rim < 100.0
 
 
 def test_fisheye190_central_fit_rms(fisheye190):
-    """Measured 0.2955 px per point: 1.08 with cornerSubPix corners (the overexposed white squares
-    spill over the black ones, so the black squares do not touch), 0.325 with the edge model's
+    """Better than OpenCV's own corners through the same calibrator (measured 0.42 px per point on the
+    3 views findChessboardCornersSB finds, 0.80 after cv2.cornerSubPix). Measured 0.2955 px per point:
+    1.08 with cornerSubPix corners (the overexposed white squares spill over the black ones, so the
+    black squares do not touch), 0.325 with the edge model's
     bloom term, 0.2955 once the corners whose fitted sigma_px is above 5x their image's median
     (next to squares cut by the paper's edge) are dropped; a point-symmetry re-refinement of the
     same grids (scratch) gave 0.266."""
-    _, _, res = fisheye190
-    assert res.fit["rms_point"] < 0.3
+    paths, corners, res = fisheye190
+    # the peer: OpenCV's own corners (findChessboardCornersSB with its accuracy refinement) of the same
+    # images through the same calibrator; the detector exists to do better than that
+    peer = _opencv_sb_corners(paths, (7, 6), 30.0)
+    peer_res = calib.calibrate(peer, "ocam", (752, 480))
+    print(f"\nFisheye190deg: {res.fit['rms_point']:.4f} px per point on {corners['pose'].nunique()} views; OpenCV's "
+          f"SB corners: {peer_res.fit['rms_point']:.4f} px per point on the {peer['pose'].nunique()} views SB finds")
+    assert peer["pose"].nunique() >= 3
+    assert res.fit["rms_point"] < peer_res.fit["rms_point"]
+
+
+def _opencv_sb_corners(paths, inner, square_mm):
+    """Corners from cv2.findChessboardCornersSB alone, ids in OpenCV's order (a consistent planar grid
+    is all a calibration needs: a mirrored labelling is a rotated board)."""
+    nx, ny = inner
+    rows = []
+    for k, p in enumerate(paths):
+        ok, c = cv2.findChessboardCornersSB(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), inner,
+                                            flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+        if ok:
+            rows += [(k, n, square_mm * (n % nx), square_mm * (n // nx), 0.0, u, v)
+                     for n, (u, v) in enumerate(c.reshape(-1, 2))]
+    return pd.DataFrame(rows, columns=["pose", "corner", "X", "Y", "Z", "u", "v"])
+
+
+def _opencv_fisheye(corners, size):
+    """cv2.fisheye.calibrate on a corners table: (rms per point, largest corner zenith in deg)."""
+    obj, img = [], []
+    for _, g in corners.groupby("pose"):
+        obj.append(g[["X", "Y", "Z"]].to_numpy(np.float64).reshape(-1, 1, 3))
+        img.append(g[["u", "v"]].to_numpy(np.float64).reshape(-1, 1, 2))
+    w, h = size
+    K = np.array([[w / 4, 0, w / 2], [0, w / 4, h / 2], [0, 0, 1.0]])
+    rms, K, D, rv, tv = cv2.fisheye.calibrate(
+        obj, img, size, K, np.zeros(4),
+        flags=cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS,
+        criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+    zen = []
+    for o, r, t in zip(obj, rv, tv):
+        R, _ = cv2.Rodrigues(r)
+        P = o.reshape(-1, 3) @ R.T + t.reshape(1, 3)
+        zen.append(np.degrees(np.arctan2(np.hypot(P[:, 0], P[:, 1]), P[:, 2])))
+    return float(rms), float(np.max(np.concatenate(zen)))
