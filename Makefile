@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 STAMP := .venv/.hhcal-installed
 
-.PHONY: setup test synth-bench bench-models bench-render bench-detect bench-calib ablation ablation-ci clean
+.PHONY: setup test synth-bench nikkor-bench bench-models bench-render bench-detect bench-calib ablation ablation-ci clean
 
 setup: $(STAMP)
 
@@ -21,6 +21,11 @@ test: $(STAMP)
 
 synth-bench: $(STAMP)
 	.venv/bin/hhcal bench
+
+# issue 15: the traced Fisheye-Nikkor 6 mm as the truth (scenes/nikkor6.toml; needs ../shared):
+# ocam orders 4-8, kb, AME, axial on the symmetric lens and 5 tolerance draws (a few minutes)
+nikkor-bench: $(STAMP)
+	$(PY) -m benchmarks.bench_nikkor --out reports/out/nikkor6
 
 bench-models: $(STAMP)
 	$(PY) -m benchmarks.bench_models

@@ -174,7 +174,10 @@ def table1_markdown(t1: pd.DataFrame, labels) -> str:
 def _role_labels(comparisons: dict):
     """The central result and the one with pupil terms (AME) that the summary sets against each other."""
     central = next((k for k, c in comparisons.items() if not c.lens.has_pupil and c.lens.central), None)
-    ame = next((k for k, c in comparisons.items() if c.lens.has_pupil), None)
+    # the pupil of AME's form (calib.pupil's figures read c2, b2); an axial result (z1..zK) carries its
+    # own verdict in its [fit] table (calib.fit.axial) and has no AME-form figures
+    ame = next((k for k, c in comparisons.items() if c.lens.has_pupil and {"b2", "c2"} <= set(c.lens.param_names)),
+               None)
     return central, ame
 
 

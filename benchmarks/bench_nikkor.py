@@ -1,0 +1,236 @@
+"""The issue-15 study: the traced Fisheye-Nikkor 6 mm as the truth, every model fitted to it.
+
+    python -m benchmarks.bench_nikkor [--out reports/out/nikkor6] [--draws 5] [--orders 4 8]
+    (make nikkor-bench)
+
+For the symmetric lens (scenes/nikkor6_lens.toml) and tolerance draws of it (seeds 1..N,
+lens_models.tolerance: element decentre 0.02-0.05 mm, tilt 1-3 arcmin, sensor tilt): one
+`hhcal bench` study of scenes/nikkor6.toml (central ocam, kb, AME, axial at central_order =
+the first order) and, for the other orders, ocam and axial again on the same corners (the
+same seed, the same truth corners and noise). The corners are the truth's exact chief-ray
+projections with Gaussian noise (noise_px of the config, 0.3 px): no render (stated in
+nikkor6.md).
+
+Per lens and model: residual RMS per coordinate and ray-error p95 (deg), 1 m / 10 m
+reprojection p95 (px) inside and beyond 90 degrees; the pupil verdict; for the non-central
+models the fitted pupil curve z_o(zenith) - z_o(0) against the traced lens's entrance pupil
+(each chief ray's point nearest the axis; for a draw, the mean over 8 azimuths) and its largest
+difference over the calibrated field. Written to OUT: nikkor6.md, nikkor6.csv, nikkor6.json,
+pupil_<lens>.png, the studies in OUT/<lens>/order<k>/, the draws' prescriptions and lens files
+in OUT/lenses/.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import lens_models as lm
+from common.atomic import atomic_write_text
+from common.jsonfile import json_default
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "scenes" / "nikkor6.toml"
+SPLIT_DEG = 90.0
+AZIMUTHS = 8
+
+
+def draw_lens(nominal_file: Path, seed: int, out: Path) -> Path:
+    """A tolerance draw of the nominal lens's prescription, written as a prescription and a lens file."""
+    from lens_models import prescription, tolerance
+
+    nominal = lm.load(nominal_file)
+    presc = tolerance.draw(nominal.prescription, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    pfile = out / f"draw{seed}.toml"
+    presc.save(pfile)
+    m = lm.traced.with_prescription(nominal, prescription.load(pfile), name=f"nikkor6_draw{seed}")
+    lfile = out / f"lens_draw{seed}.toml"
+    lm.save(m, lfile)
+    return lfile
+
+
+def truth_pupil_curve(truth, zen_deg):
+    """The traced lens's entrance pupil: z (mm) of each chief ray's point nearest the axis against its
+    zenith, averaged over AZIMUTHS azimuths (one suffices for a symmetric lens)."""
+    theta = np.radians(zen_deg)
+    zs = []
+    for phi in np.linspace(0, 2 * np.pi, AZIMUTHS, endpoint=False):
+        d = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
+        q, ok = truth.project(d * 1e6)
+        rays = truth.unproject(q)
+        o, v = rays.origin, rays.direction
+        dxy2 = np.sum(v[:, :2] ** 2, -1)
+        s = np.where(dxy2 > 0, -np.sum(o[:, :2] * v[:, :2], -1) / np.where(dxy2 > 0, dxy2, 1.0), 0.0)
+        z = o[:, 2] + s * v[:, 2]
+        zs.append(np.where(ok & rays.valid, z, np.nan))
+    z = np.nanmean(np.stack(zs), axis=0)
+    return z - z[0]
+
+
+def model_pupil_curve(m, zen_deg):
+    """z_o(rho) - z_o(0) of a fitted radial model against the zenith of its rays (NaN beyond its field)."""
+    rho = np.linspace(0.0, m.rho_max, 2049)
+    _, zo, dr, dz = m.meridian(rho)
+    zen = np.degrees(np.maximum.accumulate(np.arctan2(dr, dz)))
+    return np.where(zen_deg <= zen[-1], np.interp(zen_deg, zen, zo - zo[0]), np.nan)
+
+
+def split_figures(c) -> dict:
+    """Residual RMS per coordinate and ray-error p95 inside / beyond SPLIT_DEG (true zenith)."""
+    out = {}
+    r = c.residuals
+    zr = r["zenith_true"].to_numpy() if "zenith_true" in r.columns else r["zenith_deg"].to_numpy()
+    px = c.ray.pixels[c.ray.pixels["in_field"]]
+    for tag, mr, mp in (("in90", zr < SPLIT_DEG, px["zenith_deg"] < SPLIT_DEG),
+                        ("out90", zr >= SPLIT_DEG, px["zenith_deg"] >= SPLIT_DEG)):
+        du, dv = r["du"].to_numpy()[mr], r["dv"].to_numpy()[mr]
+        out[f"rms_coord_{tag}_px"] = float(np.sqrt(np.mean(du ** 2 + dv ** 2) / 2)) if mr.any() else np.nan
+        out[f"n_{tag}"] = int(mr.sum())
+        sel = px[mp]
+        for k, name in (("angle_deg", "ray_p95_deg"), ("reproj_1m_px", "reproj1m_p95_px"),
+                        ("reproj_10m_px", "reproj10m_p95_px")):
+            out[f"{name}_{tag}"] = float(sel[k].quantile(0.95)) if len(sel) else np.nan
+    return out
+
+
+def run_lens(label, lens_file, cfg0, orders, out, quiet):
+    from calib import read_result
+    from harness.pipeline import run_study
+    from reports.compare import compare
+
+    rows, curves = [], {}
+    truth = None
+    zen = np.linspace(0.0, 108.0, 217)
+    for order in orders:
+        models = tuple(cfg0.models) if order == orders[0] else tuple(m for m in cfg0.models if m in ("ocam", "axial"))
+        # the held-out split at the first order only: calib.fit_poses starts a pose from the rays'
+        # directions (a central closed form), which for an axial fit of order >= 6 here can put a near
+        # board's corner outside the fitted circle ("residuals not finite at the starting point")
+        cfg = dataclasses.replace(cfg0, lens=str(lens_file), central_order=int(order), models=models,
+                                  held_out_every=cfg0.held_out_every if order == orders[0] else 0)
+        sdir = out / label / f"order{order}"
+        t0 = time.perf_counter()
+        summary = run_study(cfg, sdir, quiet=True)
+        if not quiet:
+            print(f"bench_nikkor: {label} order {order}: {', '.join(models)} in {time.perf_counter() - t0:.0f} s",
+                  file=sys.stderr, flush=True)
+        if truth is None:
+            truth = lm.load(lens_file)
+            curves["truth"] = truth_pupil_curve(truth, zen)
+        noise = float(cfg.noise_px)
+        for model in models:
+            lens, _, resid = read_result(sdir / f"{model}.toml")
+            c = compare(lens, truth, resid, label=model)
+            f = lens.fit or {}
+            row = {"lens": label, "model": model, "order": order if model in ("ocam", "ame", "axial") else None,
+                   "rms_coord_px": float(f.get("rms_coord", np.nan)), "noise_px": noise,
+                   "reaches_noise": None, **split_figures(c),
+                   "ray_p95_field_deg": summary["ray_error"][model]["angle_field_p95_deg"],
+                   "field_deg": summary["ray_error"][model]["field_deg"]}
+            # reaching the noise: the residual's chi-square band for 2N - p dof, 3 sigma
+            n, p = int(f.get("n_points", 0)), int(f.get("n_params", 0))
+            dof = max(2 * n - p, 1)
+            row["reaches_noise"] = bool(row["rms_coord_px"] ** 2 * 2 * n / noise ** 2 <= dof + 3 * np.sqrt(2 * dof))
+            if model in ("ame", "axial"):
+                row["verdict"] = f.get("verdict")
+                mc = model_pupil_curve(lens, zen)
+                key = f"{model}_order{order}"
+                curves[key] = mc
+                inside = zen <= row["field_deg"]
+                row["pupil_max_diff_mm"] = float(np.nanmax(np.abs(mc[inside] - curves["truth"][inside])))
+                row["pupil_edge_fit_mm"] = float(mc[inside][~np.isnan(mc[inside])][-1])
+                row["pupil_edge_truth_mm"] = float(curves["truth"][inside][-1])
+            std = {k: v for k, v in summary.get("params", {}).get(model, {}).items()} if summary.get("params") else {}
+            row["params"] = std or None
+            rows.append(row)
+    return rows, zen, curves
+
+
+def plot_pupil(label, zen, curves, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    ax.plot(zen, curves["truth"], "k-", lw=2.5, label="traced entrance pupil (chief rays' axis crossing)")
+    for k, v in curves.items():
+        if k != "truth":
+            ax.plot(zen, v, lw=1.3, label=f"{k} fitted z_o")
+    ax.set_xlabel("zenith (deg)")
+    ax.set_ylabel("z_o - z_o(0) (mm, toward the object)")
+    ax.set_title(f"{label}: pupil curve")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    from common.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def markdown(rows, cfg) -> str:
+    cols = ["lens", "model", "order", "rms_coord_in90_px", "rms_coord_out90_px", "ray_p95_deg_in90", "ray_p95_deg_out90",
+            "reproj1m_p95_px_in90", "reproj1m_p95_px_out90", "reproj10m_p95_px_in90", "reproj10m_p95_px_out90",
+            "reaches_noise", "pupil_max_diff_mm", "pupil_edge_fit_mm", "pupil_edge_truth_mm"]
+    fmt = lambda v: "" if v is None or (isinstance(v, float) and np.isnan(v)) else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
+    L = ["# The traced Fisheye-Nikkor 6 mm: every model against it (issue 15)", "",
+         f"Corners: the truth's exact chief-ray projections plus Gaussian noise of {cfg.noise_px:g} px per coordinate "
+         "(no render); boards near (0.3-0.6 m) and far (2-5 m) on shared lines of sight; every "
+         f"{cfg.held_out_every}th pose held out. Split at {SPLIT_DEG:g} deg true zenith; ray errors on the calibrated "
+         "field after the fitted frame alignment. reaches_noise: residual inside the 3-sigma chi-square band of the "
+         "noise.", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        L.append("| " + " | ".join(fmt(r.get(c)) for c in cols) + " |")
+    L += ["", "## Pupil verdicts", ""]
+    for r in rows:
+        if r.get("verdict"):
+            L.append(f"- {r['lens']} {r['model']} order {r['order']}: {r['verdict']}")
+    return "\n".join(L) + "\n"
+
+
+def main(argv=None) -> int:
+    from harness.pipeline import load_config
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(ROOT / "reports" / "out" / "nikkor6"))
+    ap.add_argument("--config", default=str(CONFIG))
+    ap.add_argument("--draws", type=int, default=5, help="tolerance draws, seeds 1..N (0: the symmetric lens only)")
+    ap.add_argument("--orders", type=int, nargs=2, default=(4, 8), metavar=("FIRST", "LAST"),
+                    help="central polynomial orders (the first with every model)")
+    ap.add_argument("--quiet", action="store_true")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    cfg = load_config(a.config)
+    nominal = Path(cfg.lens)
+    orders = list(range(a.orders[0], a.orders[1] + 1))
+    lenses = [("symmetric", nominal)] + [(f"draw{s}", draw_lens(nominal, s, out / "lenses")) for s in range(1, a.draws + 1)]
+    rows = []
+    t0 = time.perf_counter()
+    for label, lf in lenses:
+        r, zen, curves = run_lens(label, lf, cfg, orders, out, a.quiet)
+        rows += r
+        plot_pupil(label, zen, curves, out / f"pupil_{label}.png")
+    flat = pd.DataFrame([{k: v for k, v in r.items() if k != "params"} for r in rows])
+    from common.atomic import atomic_path
+
+    with atomic_path(out / "nikkor6.csv") as tmp:
+        flat.to_csv(tmp, index=False, float_format="%.6g")
+    atomic_write_text(out / "nikkor6.json", json.dumps({"rows": rows, "seconds": time.perf_counter() - t0},
+                                                       indent=1, default=json_default) + "\n")
+    atomic_write_text(out / "nikkor6.md", markdown(rows, cfg))
+    print(markdown(rows, cfg))
+    print(f"bench_nikkor: {len(lenses)} lenses in {time.perf_counter() - t0:.0f} s -> {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
