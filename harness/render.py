@@ -13,6 +13,13 @@ writes into the folder
                                 NaN where the lens cannot see the corner)
     manifest.json               versions, timings, content hashes, cache key: written LAST
 
+One render writes a folder at a time: it holds .hhcal-render.lock (flock; a second render is
+refused with the holder's pid, a killed holder's lock is free at once). Every file is written
+into .staging-<pid>/ first and hashed there; only a finished render moves them into place and
+then writes the manifest, so a failed or killed render leaves the previous data set (or
+nothing), and the manifest's hashes are those of the bytes this render wrote (a folder with
+files of two renders is never complete). Readers (harness.dataset) check those hashes.
+
 The board is a one-sided area emitter carrying the chessboard texture (one texel per square,
 nearest filtering: the squares are exact), seen with max_depth 1, so shading is noise free
 and only anti-aliasing noise remains; rays that miss it see a grey background. The camera
