@@ -177,7 +177,6 @@ def main(argv=None) -> int:
     caught = []
     try:
         with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("default")
             check_arguments(args)
             check_outputs(args.command, args)
             rc = importlib.import_module(args._module).run(args)
