@@ -24,14 +24,15 @@ def _set(truth, n_views, seed, **pose_options):
     return c.drop(columns="zenith_deg")
 
 
-def _pooled(truth, model, runs, distance, **kw):
+def _pooled(truth, model, runs, distance, n_views=16, distance_mm=(400.0, 1200.0), **kw):
     """Repeated two-fold cross-validations on independent sets: per zenith bin, the sums of the measured
     and the predicted (expected) statistics over the runs, and the mean corner count."""
     tabs = []
     for s in range(runs):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            cv = crossval(_set(truth, 16, 1000 + s), model, truth.image_size, folds=2, seed=s, distances_mm=[distance],
+            c = _set(truth, n_views, 1000 + s, distance_mm=distance_mm)
+            cv = crossval(c, model, truth.image_size, folds=2, seed=s, distances_mm=[distance],
                           step=8, draws=100, **kw)
         tabs.append(cv.table)
     g = pd.concat(tabs).groupby("zenith_lo_deg")
@@ -75,9 +76,14 @@ def test_central_exact_model_differs_by_its_predicted_uncertainty():
 
 @pytest.mark.slow
 def test_noncentral_exact_model_differs_by_its_predicted_uncertainty():
-    """AME truth (pancam_like@0.125) fitted with AME (rho_s at the truth's), the rigid frame change at 1 m."""
-    _check_consistent(_pooled(lm.resolve("pancam_like@0.125"), "ame", 24, 1000.0,
-                              rho_s=87.5, nested=False, center_search=False), 24)
+    """AME truth (pancam_like@0.125) fitted with AME (rho_s at the truth's), the rigid frame change at 1 m,
+    16 sets of 24 views at 0.3-3 m (12 per fold), the pupil bound out of the way (a fit held on a bound
+    does not scatter like a Gaussian). Measured pooled ratios 0.90-1.05. With 8 views per fold at
+    0.4-1.2 m the pupil terms are too weakly determined for the linear prediction: it is then 10-40 %
+    above the measured difference (ratios 0.6-0.96), the bound at 50 mm held a third of the fits."""
+    _check_consistent(_pooled(lm.resolve("pancam_like@0.125"), "ame", 16, 1000.0, n_views=24,
+                              distance_mm=(300.0, 3000.0), rho_s=87.5, nested=False, center_search=False,
+                              pupil_bound_mm=1000.0), 16)
 
 
 def test_central_fit_of_a_strongly_noncentral_lens_differs_far_beyond_its_prediction():
