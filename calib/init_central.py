@@ -215,7 +215,9 @@ def search_center(view, Xb, uv, image_size, order, K, levels=4, grid=5, window=0
     best = _grid_search(view, Xb, uv, c0, half, order, K, levels, grid)
     rc = radial_center(view, Xb, uv, K)
     lo, hi = uv.min(axis=0), uv.max(axis=0)
-    if rc is not None and np.all(np.abs(rc - (lo + hi) / 2) <= (hi - lo)):     # near the corners' extent
+    near = best is not None and rc is not None and \
+        np.hypot(*(rc - best.center)) < window * min(w, h) / 2 ** levels      # the search's last step
+    if rc is not None and not near and np.all(np.abs(rc - (lo + hi) / 2) <= (hi - lo)):   # near the corners
         # where it matters the radial centre sits within a few px of the truth: a small local search
         cand = _grid_search(view, Xb, uv, rc, half / 5, order, K, 3, 3)
         if cand is not None and (best is None or cand.error_rad < best.error_rad):
