@@ -79,6 +79,7 @@ class StudyConfig:
     seed: int | None = None                        # overrides the scene's seed
 
     def validate(self):
+        self._check_types()
         if self.corners not in CORNER_SOURCES:
             raise ConfigError(f"corners = {self.corners!r}: expected one of {', '.join(CORNER_SOURCES)}")
         from calib import calibration_models
@@ -101,6 +102,28 @@ class StudyConfig:
         if not np.isfinite(self.shift_scale) or self.shift_scale < 0:
             raise ConfigError(f"shift_scale = {self.shift_scale!r}: must be >= 0")
         return self
+
+    def _check_types(self):
+        """Each key's type first, so that a string where a number belongs is one line (issue 20)."""
+        def need(ok, key, what):
+            if not ok:
+                raise ConfigError(f"{key} = {getattr(self, key)!r}: must be {what}")
+        num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+        integer = lambda v: isinstance(v, int) and not isinstance(v, bool)      # noqa: E731
+        for key in ("noise_px", "shift_scale", "outlier_sigma"):
+            need(num(getattr(self, key)), key, "a number")
+        need(integer(self.held_out_every), "held_out_every", "an integer")
+        need(integer(self.central_order), "central_order", "an integer")
+        need(self.seed is None or (integer(self.seed) and self.seed >= 0), "seed", "an integer >= 0")
+        need(isinstance(self.compare_seeded, bool), "compare_seeded", "true or false")
+        need(self.lens is None or isinstance(self.lens, str), "lens", "a lens file or built-in name")
+        need(isinstance(self.models, (list, tuple)) and all(isinstance(m, str) for m in self.models), "models",
+             "a list of model names")
+        for key in ("scene_overrides", "calib", "report"):
+            need(isinstance(getattr(self, key), dict), key, "a table")
+        for model, opts in self.calib.items():
+            if not isinstance(opts, dict):
+                raise ConfigError(f"calib.{model} = {opts!r}: must be a table of calibrate options")
 
 
 def load_config(path) -> StudyConfig:
