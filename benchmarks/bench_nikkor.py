@@ -56,10 +56,13 @@ def draw_lens(nominal_file: Path, seed: int, out: Path) -> Path:
     return lfile
 
 
-def truth_pupil_curve(truth, zen_deg):
+def truth_pupil_curve(truth, zen_deg, min_deg=5.0):
     """The traced lens's entrance pupil: z (mm) of each chief ray's point nearest the axis against its
-    zenith, averaged over AZIMUTHS azimuths (one suffices for a symmetric lens)."""
-    theta = np.radians(zen_deg)
+    zenith, averaged over AZIMUTHS azimuths (one suffices for a symmetric lens). The camera frame's
+    origin is the nominal paraxial entrance pupil (lens_models.traced), so z(0) = 0 for the nominal
+    lens; below min_deg a drawn lens's nearly axial chief rays have no well-defined nearest point
+    (NaN there, 0 at zenith 0 for the symmetric lens)."""
+    theta = np.radians(np.maximum(zen_deg, 1e-3))
     zs = []
     for phi in np.linspace(0, 2 * np.pi, AZIMUTHS, endpoint=False):
         d = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
@@ -71,7 +74,14 @@ def truth_pupil_curve(truth, zen_deg):
         z = o[:, 2] + s * v[:, 2]
         zs.append(np.where(ok & rays.valid, z, np.nan))
     z = np.nanmean(np.stack(zs), axis=0)
-    return z - z[0]
+    return np.where(zen_deg >= min_deg, z, 0.0 if _symmetric(truth) else np.nan)
+
+
+def _symmetric(truth) -> bool:
+    try:
+        return truth.meridian is not None
+    except Exception:       # a decentred traced lens has no meridional table
+        return False
 
 
 def model_pupil_curve(m, zen_deg):
@@ -100,7 +110,7 @@ def split_figures(c) -> dict:
     return out
 
 
-def run_lens(label, lens_file, cfg0, orders, out, quiet):
+def run_lens(label, lens_file, cfg0, orders, out, quiet, reuse=False):
     from calib import read_result
     from harness.pipeline import run_study
     from reports.compare import compare
@@ -117,7 +127,10 @@ def run_lens(label, lens_file, cfg0, orders, out, quiet):
                                   held_out_every=cfg0.held_out_every if order == orders[0] else 0)
         sdir = out / label / f"order{order}"
         t0 = time.perf_counter()
-        summary = run_study(cfg, sdir, quiet=True)
+        if reuse and (sdir / "summary.json").is_file():
+            summary = json.loads((sdir / "summary.json").read_text())
+        else:
+            summary = run_study(cfg, sdir, quiet=True)
         if not quiet:
             print(f"bench_nikkor: {label} order {order}: {', '.join(models)} in {time.perf_counter() - t0:.0f} s",
                   file=sys.stderr, flush=True)
@@ -207,6 +220,7 @@ def main(argv=None) -> int:
     ap.add_argument("--orders", type=int, nargs=2, default=(4, 8), metavar=("FIRST", "LAST"),
                     help="central polynomial orders (the first with every model)")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--reuse", action="store_true", help="take a study folder's results when its summary.json exists")
     a = ap.parse_args(argv)
     out = Path(a.out)
     cfg = load_config(a.config)
@@ -216,7 +230,7 @@ def main(argv=None) -> int:
     rows = []
     t0 = time.perf_counter()
     for label, lf in lenses:
-        r, zen, curves = run_lens(label, lf, cfg, orders, out, a.quiet)
+        r, zen, curves = run_lens(label, lf, cfg, orders, out, a.quiet, a.reuse)
         rows += r
         plot_pupil(label, zen, curves, out / f"pupil_{label}.png")
     flat = pd.DataFrame([{k: v for k, v in r.items() if k != "params"} for r in rows])
