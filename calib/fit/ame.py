@@ -16,6 +16,7 @@ from lens_models import AmeModel, point_zenith_deg
 from ..checks import CalibError
 from ..problem import BundleProblem
 from ..pupil import fit_limit, nested_test, pupil_summary, search_bound_text, verdict
+from ..result import finalize
 from . import ocam
 from .ame_search import AmeSearch
 from .stages import WORK_ZENITH, Fit, board_terms, carry, declared, say
@@ -199,8 +200,6 @@ def _fit_nested(nest, x_full, x_central, rho_n, searched, n_free_rho, bracket, l
 
 def finish(result, fit, obs, table, opts):
     """rho_s curve, the central fit, pupil figures, the nested test and the verdict (issue 8)."""
-    from ..result import finalize
-
     ex = fit.extra
     f = result.lens.fit
     f["rho_s"] = float(ex["rho_s"])
