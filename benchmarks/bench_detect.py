@@ -14,7 +14,8 @@ bin (the first with at least 20 corners).
 
 The images are a pancam_like data set rendered once per size with harness.render (cached in
 DIR/data_<size>; boards from 0 to 120 degrees zenith, 16 spp). For each image: harness.detect's
-blind detection (finders with fallbacks, orientation, checks, subpixel refinement) and
+blind detection (the valid region measured from the image, finders with fallbacks, orientation,
+checks, subpixel refinement) and
 cv2.findChessboardCornersSB(EXHAUSTIVE | ACCURACY) alone on the same 8-bit image, alternated,
 `reps` times each; the table gives median seconds per image, the ratio, and how many boards each
 found. Image reading is not timed. Prints a markdown table and writes it with a JSON copy to DIR.
@@ -147,7 +148,7 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
         img = D.read_image(path)
         img8 = D.to_uint8(img)
         t_sb, ok_sb = _median_time(lambda: cv2.findChessboardCornersSB(img8, board.inner, flags=SB_ONLY_FLAGS)[0], reps)
-        t_ours, res = _median_time(lambda: D.detect_blind(img, board), reps)
+        t_ours, res = _median_time(lambda: D.detect_blind(img, board, D.measure_valid(img)), reps)
         sb.append(t_sb)
         ours.append(t_ours)
         found_sb += bool(ok_sb)

@@ -5,7 +5,7 @@ region) and seeded (refine the truth plus a random offset: separates detector er
 error). One job per module, imports pointing down this list:
 
     images.py         reading an image, its 8-bit copy, a folder of images, the board of a folder
-    region.py         which pixels are image (the valid-pixel mask) and which corners lie outside it
+    region.py         which pixels are image: measured from the image, or the user's mask or circle
     grid.py           geometry of a found grid: handedness, spacing, predictions, extension, row check
     subpix.py         the edge-model fit of one corner (curved lines, symmetric profile, sigma_px)
     refine.py         subpixel refinement: cornerSubPix windows from the spacing, then subpix
@@ -34,11 +34,11 @@ from .grid import grid_handedness
 from .images import DetectError, ImageError, board_from_inner, read_image, to_uint8
 from .orient import HANDEDNESS, orient_grid
 from .refine import corner_axes, refine_corners
-from .region import image_circle_mask
+from .region import image_circle_mask, measure_valid, region_rule
 from .result import ImageResult
 from .seeded import detect_seeded
 
 __all__ = ["DetectError", "FINDERS", "Found", "HANDEDNESS", "ImageError", "ImageResult", "add_arguments",
            "board_from_inner", "corner_axes", "detect_blind", "detect_dataset", "detect_images", "detect_seeded",
-           "find_grid", "grid_handedness", "image_circle_mask", "orient_grid", "read_image", "refine_corners",
-           "run", "run_images", "scene_board", "search", "to_uint8"]
+           "find_grid", "grid_handedness", "image_circle_mask", "measure_valid", "orient_grid", "read_image", "refine_corners",
+           "region_rule", "run", "run_images", "scene_board", "search", "to_uint8"]

@@ -1,5 +1,12 @@
 """Detection of many images: a folder of images (blind) or a rendered data set (SPEC 5, blind or
-seeded), as (corners table, per-image report)."""
+seeded), as (corners table, per-image report).
+
+Blind detection knows only the images and what a user can give: the board (a data set's
+scene.toml, or --inner/--square-mm) and, optionally, the valid-pixel region (--mask, --circle);
+otherwise that region is measured from each image (region.measure_valid). It reads none of a data
+set's lens.toml, truth.csv, poses.csv or manifest.json, so a data set is detected exactly as its
+bare images are. Seeded detection reads the truth (its start positions) and leaves the pixels
+outside the truth lens's image circle out of the subpixel fit."""
 from __future__ import annotations
 
 import sys
@@ -9,7 +16,7 @@ import numpy as np
 
 from .blind import detect_blind
 from .images import DetectError, ImageError, board_from_inner, read_image
-from .region import image_circle_mask
+from .region import image_circle_mask, measure_valid
 from .result import empty_result
 from .seeded import SEEDED_MAX_MOVE, detect_seeded, seed_positions
 from .tables import result_tables
@@ -35,33 +42,36 @@ def run_images(paths, board, per_image, quiet):
     return result_tables(board, results, paths)
 
 
-def detect_images(paths, inner, square_mm, mode="blind", quiet=True):
-    """Blind detection on any images: (corners_df, report_df); pose = index of the image in paths."""
+def detect_images(paths, inner, square_mm, mode="blind", quiet=True, region=measure_valid):
+    """Blind detection on any images: (corners_df, report_df); pose = index of the image in paths.
+    region: img -> valid mask or None (region.region_rule: measured, or the user's mask or circle)."""
     if mode != "blind":
         raise DetectError(f"images without truth can only be detected blind, not {mode!r}")
     board = board_from_inner(inner, square_mm)
     paths = [Path(p) for p in paths]
-    return run_images(paths, board, lambda i, img: detect_blind(img, board), quiet)
+    return run_images(paths, board, lambda i, img: detect_blind(img, board, region(img)), quiet)
 
 
-def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=True):
+def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=True, region=measure_valid):
     """Detect every image of a rendered data set (SPEC 5): (corners_df, report_df), pose ids of the set.
 
+    blind: the board from scene.toml and the images (pose ids from their names), nothing else
+    (see the module docstring); region as in detect_images.
     seeded: start from the truth plus an offset of seed_offset_px in a random direction (seeded,
     deterministic), refine; corners that are not visible in the truth are not refined, corners that
-    end farther than 3 x seed_offset_px + 0.5 px from their start are dropped (run off).
-    Both modes leave the pixels outside the lens's image circle (image_circle_mask) out of the
-    subpixel fit: they are not image. That is camera knowledge, not knowledge of the corners."""
+    end farther than 3 x seed_offset_px + 0.5 px from their start are dropped (run off); the pixels
+    outside the truth lens's image circle (image_circle_mask) are left out of the subpixel fit."""
     if mode not in ("blind", "seeded"):
         raise DetectError(f"mode must be blind or seeded, not {mode!r}")
-    ds = load_dataset(directory)
-    board = scene_board(ds.scene)
-    valid = image_circle_mask(ds.lens)
-    paths = list(ds.image_paths)
-    poses = [int(k) for k in ds.poses["pose"]]
     if mode == "blind":
-        per_image = lambda i, img: detect_blind(img, board, valid)  # noqa: E731
+        board, paths, poses = blind_inputs(directory)
+        per_image = lambda i, img: detect_blind(img, board, region(img))  # noqa: E731
     else:
+        ds = load_dataset(directory)
+        board = scene_board(ds.scene)
+        valid = image_circle_mask(ds.lens)
+        paths = list(ds.image_paths)
+        poses = [int(k) for k in ds.poses["pose"]]
         seeds = seed_positions(ds.truth, board, poses, seed_offset_px, seed)
         max_move = SEEDED_MAX_MOVE * seed_offset_px + 0.5
         per_image = lambda i, img: detect_seeded(img, board, *seeds[i], max_move=max_move, valid=valid)  # noqa: E731
@@ -70,6 +80,26 @@ def detect_dataset(directory, mode="blind", seed_offset_px=0.5, seed=0, quiet=Tr
     corners["pose"] = index[corners["pose"].to_numpy(dtype=int)]
     report["pose"] = index[report["pose"].to_numpy(dtype=int)]
     return corners, report
+
+
+def blind_inputs(directory):
+    """What blind detection reads of a data set: (board from scene.toml, image paths, pose ids from
+    the image names images/pose_NNN.exr, in pose order)."""
+    from scenes.scene import load_scene
+
+    directory = Path(directory)
+    if not (directory / "scene.toml").is_file():
+        raise DetectError(f"{directory}: no scene.toml: not a data set (a folder of images needs --inner and --square-mm)")
+    found = []
+    for p in (directory / "images").glob("pose_*.exr"):
+        try:
+            found.append((int(p.stem[len("pose_"):]), p))
+        except ValueError:
+            continue
+    if not found:
+        raise DetectError(f"{directory}: no images/pose_NNN.exr: an empty or unfinished data set")
+    found.sort()
+    return scene_board(load_scene(directory / "scene.toml")), [p for _, p in found], [k for k, _ in found]
 
 
 def load_dataset(directory):

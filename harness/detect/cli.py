@@ -10,6 +10,7 @@ from common.tables import write_table
 
 from .batch import detect_dataset, detect_images, load_dataset
 from .images import DetectError, image_paths
+from .region import region_rule
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,6 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--square-mm", type=float, help="square size in mm (a folder of real images)")
     p.add_argument("--seed-offset-px", type=float, default=0.5, help="seeded mode: start offset from the truth, px")
     p.add_argument("--seed", type=int, default=0, help="seeded mode: seed of the random offset directions")
+    p.add_argument("--mask", metavar="FILE", help="blind: the valid pixels (an image, nonzero = valid; "
+                   "default: measured from each image)")
+    p.add_argument("--circle", nargs=3, type=float, metavar=("CX", "CY", "R"),
+                   help="blind: the valid pixels are the disc of radius R px about (CX, CY) (default: measured)")
     p.add_argument("--report-dir", help="data sets: write the per-zenith-bin detector report (CSV + PNG) here")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -31,13 +36,18 @@ def run(args) -> int:
     d = Path(args.dir)
     if not d.is_dir():
         raise DetectError(f"{d}: no such folder")
+    if args.mode != "blind" and (args.mask is not None or args.circle is not None):
+        raise DetectError("--mask and --circle give blind detection its valid pixels; seeded mode uses the truth lens's")
+    region = region_rule(args.mask, args.circle)
     is_dataset = (d / "scene.toml").is_file() or (d / "truth.csv").is_file()
     if is_dataset and args.inner is None:
-        corners, report = detect_dataset(d, args.mode, args.seed_offset_px, args.seed, quiet=args.quiet)
+        corners, report = detect_dataset(d, args.mode, args.seed_offset_px, args.seed, quiet=args.quiet,
+                                         region=region)
     else:
         if args.inner is None or args.square_mm is None:
             raise DetectError(f"{d}: not a data set (no scene.toml); give --inner NX NY and --square-mm S for a folder of images")
-        corners, report = detect_images(image_paths(d), args.inner, args.square_mm, args.mode, quiet=args.quiet)
+        corners, report = detect_images(image_paths(d), args.inner, args.square_mm, args.mode, quiet=args.quiet,
+                                        region=region)
     out = Path(args.out)
     write_table(corners, out)
     write_table(report, out.with_name(out.stem + "_images.csv"))
