@@ -7,9 +7,10 @@ For the symmetric lens (scenes/nikkor6_lens.toml) and tolerance draws of it (see
 lens_models.tolerance: element decentre 0.02-0.05 mm, tilt 1-3 arcmin, sensor tilt): one
 `hhcal bench` study of scenes/nikkor6.toml (central ocam, kb, AME, axial at central_order =
 the first order) and, for the other orders, ocam and axial again on the same corners (the
-same seed, the same truth corners and noise). The corners are the truth's exact chief-ray
-projections with Gaussian noise (noise_px of the config, 0.3 px): no render (stated in
-nikkor6.md).
+same seed, the same corners). Corners as the config says (rendered at 1024 px, 16 spp, seeded
+detection), or with --corners truth --noise-px 0.3 the truth's exact chief-ray projections
+with Gaussian noise (about a real detector's). "The noise" a fit is held against is known from
+the truth: the added sigma, or the detected corners' RMS error against the truth.
 
 Per lens and model: residual RMS per coordinate and ray-error p95 (deg), 1 m / 10 m
 reprojection p95 (px) inside and beyond 90 degrees; the pupil verdict; for the non-central
@@ -39,18 +40,24 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "scenes" / "nikkor6.toml"
 SPLIT_DEG = 90.0
 AZIMUTHS = 8
+RENDER_TABLE_PX = 4.0
 
 
-def draw_lens(nominal_file: Path, seed: int, out: Path) -> Path:
-    """A tolerance draw of the nominal lens's prescription, written as a prescription and a lens file."""
+def draw_lens(nominal_file: Path, seed: int, out: Path, render_table_px: float = RENDER_TABLE_PX) -> Path:
+    """A tolerance draw of the nominal lens's prescription, written as a prescription and a lens file
+    (rendered through the nominal chief-ray table plus a table of the draw's corrections,
+    traced.render_table_px: within 1e-4 px of the full trace, 4x faster)."""
     from lens_models import prescription, tolerance
+    from lens_models.traced import TracedModel
 
     nominal = lm.load(nominal_file)
     presc = tolerance.draw(nominal.prescription, seed)
     out.mkdir(parents=True, exist_ok=True)
     pfile = out / f"draw{seed}.toml"
     presc.save(pfile)
-    m = lm.traced.with_prescription(nominal, prescription.load(pfile), name=f"nikkor6_draw{seed}")
+    m = TracedModel(nominal.image_size, nominal.center, nominal.max_zenith_deg, prescription.load(pfile), nominal.pitch,
+                    nominal.image_plane_shift_mm, nominal.sampling, nominal.f_number, nominal.focus_mm, nominal.clip,
+                    name=f"nikkor6_draw{seed}", render_table_px=render_table_px)
     lfile = out / f"lens_draw{seed}.toml"
     lm.save(m, lfile)
     return lfile
@@ -110,6 +117,33 @@ def split_figures(c) -> dict:
     return out
 
 
+def fitted_corners(study: Path, held_out_every: int):
+    """The corners a study's fits saw: corners_fit.csv less the held-out poses and the rejected corners."""
+    from common.tables import read_corners
+    from harness.pipeline import split_held_out
+
+    train, _ = split_held_out(read_corners(study / "corners_fit.csv"), held_out_every)
+    rej = study / "corners_rejected.csv"
+    if rej.is_file():
+        r = read_corners(rej)
+        drop = pd.MultiIndex.from_frame(train[["pose", "corner"]]).isin(pd.MultiIndex.from_frame(r[["pose", "corner"]]))
+        train = train[~drop].reset_index(drop=True)
+    return train
+
+
+def refit_orders(first: Path, sdir: Path, models, order, cfg, reuse):
+    import calib
+
+    sdir.mkdir(parents=True, exist_ok=True)
+    if reuse and all((sdir / f"{m}.toml").is_file() for m in models):
+        return
+    corners = fitted_corners(first, cfg.held_out_every)
+    size = tuple(json.loads((first / "summary.json").read_text())["truth"]["image_size"])
+    for m in models:
+        res = calib.calibrate(corners, m, size, order=int(order), **cfg.calib.get(m, {}))
+        calib.write_result(res, sdir / f"{m}.toml", force=True)
+
+
 def run_lens(label, lens_file, cfg0, orders, out, quiet, reuse=False):
     from calib import read_result
     from harness.pipeline import run_study
@@ -118,26 +152,33 @@ def run_lens(label, lens_file, cfg0, orders, out, quiet, reuse=False):
     rows, curves = [], {}
     truth = None
     zen = np.linspace(0.0, 108.0, 217)
+    first = out / label / f"order{orders[0]}"
+    summary = None
     for order in orders:
-        models = tuple(cfg0.models) if order == orders[0] else tuple(m for m in cfg0.models if m in ("ocam", "axial"))
-        # the held-out split at the first order only: calib.fit_poses starts a pose from the rays'
-        # directions (a central closed form), which for an axial fit of order >= 6 here can put a near
-        # board's corner outside the fitted circle ("residuals not finite at the starting point")
-        cfg = dataclasses.replace(cfg0, lens=str(lens_file), central_order=int(order), models=models,
-                                  held_out_every=cfg0.held_out_every if order == orders[0] else 0)
         sdir = out / label / f"order{order}"
         t0 = time.perf_counter()
-        if reuse and (sdir / "summary.json").is_file():
-            summary = json.loads((sdir / "summary.json").read_text())
+        cfg = dataclasses.replace(cfg0, lens=str(lens_file), central_order=int(order))
+        if order == orders[0]:
+            models = tuple(cfg0.models)
+            if reuse and (sdir / "summary.json").is_file():
+                summary = json.loads((sdir / "summary.json").read_text())
+            else:
+                summary = run_study(cfg, sdir, quiet=True)
         else:
-            summary = run_study(cfg, sdir, quiet=True)
+            # the other orders on the first study's fitted corners (no second render or detection)
+            models = tuple(m for m in cfg0.models if m in ("ocam", "axial"))
+            refit_orders(first, sdir, models, order, cfg0, reuse)
         if not quiet:
             print(f"bench_nikkor: {label} order {order}: {', '.join(models)} in {time.perf_counter() - t0:.0f} s",
                   file=sys.stderr, flush=True)
         if truth is None:
             truth = lm.load(lens_file)
             curves["truth"] = truth_pupil_curve(truth, zen)
-        noise = float(cfg.noise_px)
+        # the corners' noise against the truth: the added Gaussian's sigma (truth corners), or what the
+        # detector's corners kept by the fits are off the truth by (a render: known truth, not sigma_px)
+        det = (summary.get("detector") or {}).get(cfg.corners) or {}
+        noise = float(cfg.noise_px) if cfg.corners == "truth" else float(np.hypot(det.get("rms_coord_kept_px", np.nan),
+                                                                                  cfg.noise_px))
         for model in models:
             lens, _, resid = read_result(sdir / f"{model}.toml")
             c = compare(lens, truth, resid, label=model)
@@ -145,8 +186,7 @@ def run_lens(label, lens_file, cfg0, orders, out, quiet, reuse=False):
             row = {"lens": label, "model": model, "order": order if model in ("ocam", "ame", "axial") else None,
                    "rms_coord_px": float(f.get("rms_coord", np.nan)), "noise_px": noise,
                    "reaches_noise": None, **split_figures(c),
-                   "ray_p95_field_deg": summary["ray_error"][model]["angle_field_p95_deg"],
-                   "field_deg": summary["ray_error"][model]["field_deg"]}
+                   "ray_p95_field_deg": c.ray.summary()["angle_field_p95_deg"], "field_deg": c.ray.field_deg}
             # reaching the noise: the residual's chi-square band for 2N - p dof, 3 sigma
             n, p = int(f.get("n_points", 0)), int(f.get("n_params", 0))
             dof = max(2 * n - p, 1)
@@ -160,8 +200,7 @@ def run_lens(label, lens_file, cfg0, orders, out, quiet, reuse=False):
                 row["pupil_max_diff_mm"] = float(np.nanmax(np.abs(mc[inside] - curves["truth"][inside])))
                 row["pupil_edge_fit_mm"] = float(mc[inside][~np.isnan(mc[inside])][-1])
                 row["pupil_edge_truth_mm"] = float(curves["truth"][inside][-1])
-            std = {k: v for k, v in summary.get("params", {}).get(model, {}).items()} if summary.get("params") else {}
-            row["params"] = std or None
+            row["params"] = (summary.get("params") or {}).get(model) if order == orders[0] else None
             rows.append(row)
     return rows, zen, curves
 
@@ -191,13 +230,15 @@ def plot_pupil(label, zen, curves, path):
 
 
 def markdown(rows, cfg) -> str:
-    cols = ["lens", "model", "order", "rms_coord_in90_px", "rms_coord_out90_px", "ray_p95_deg_in90", "ray_p95_deg_out90",
+    cols = ["lens", "model", "order", "noise_px", "rms_coord_in90_px", "rms_coord_out90_px", "ray_p95_deg_in90", "ray_p95_deg_out90",
             "reproj1m_p95_px_in90", "reproj1m_p95_px_out90", "reproj10m_p95_px_in90", "reproj10m_p95_px_out90",
             "reaches_noise", "pupil_max_diff_mm", "pupil_edge_fit_mm", "pupil_edge_truth_mm"]
     fmt = lambda v: "" if v is None or (isinstance(v, float) and np.isnan(v)) else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
     L = ["# The traced Fisheye-Nikkor 6 mm: every model against it (issue 15)", "",
-         f"Corners: the truth's exact chief-ray projections plus Gaussian noise of {cfg.noise_px:g} px per coordinate "
-         "(no render); boards near (0.3-0.6 m) and far (2-5 m) on shared lines of sight; every "
+         ("Corners: the truth's exact chief-ray projections plus Gaussian noise of "
+          f"{cfg.noise_px:g} px per coordinate (no render)" if cfg.corners == "truth" else
+          f"Corners: rendered at 1024 px and detected ({cfg.corners}), noise_px = {cfg.noise_px:g} added; noise_px in "
+          "the table = the kept corners' RMS error against the truth") + "; boards near (0.3-0.6 m) and far (2-5 m) on shared lines of sight; every "
          f"{cfg.held_out_every}th pose held out. Split at {SPLIT_DEG:g} deg true zenith; ray errors on the calibrated "
          "field after the fitted frame alignment. reaches_noise: residual inside the 3-sigma chi-square band of the "
          "noise.", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -219,11 +260,19 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=5, help="tolerance draws, seeds 1..N (0: the symmetric lens only)")
     ap.add_argument("--orders", type=int, nargs=2, default=(4, 8), metavar=("FIRST", "LAST"),
                     help="central polynomial orders (the first with every model)")
+    ap.add_argument("--corners", choices=("blind", "seeded", "truth"), default=None,
+                    help="corner source (default: the config's; truth = exact projections, no render)")
+    ap.add_argument("--noise-px", type=float, default=None, help="Gaussian corner noise (default: the config's)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="take a study folder's results when its summary.json exists")
     a = ap.parse_args(argv)
     out = Path(a.out)
     cfg = load_config(a.config)
+    if a.corners is not None:
+        cfg = dataclasses.replace(cfg, corners=a.corners)
+    if a.noise_px is not None:
+        cfg = dataclasses.replace(cfg, noise_px=float(a.noise_px))
+    cfg.validate()
     nominal = Path(cfg.lens)
     orders = list(range(a.orders[0], a.orders[1] + 1))
     lenses = [("symmetric", nominal)] + [(f"draw{s}", draw_lens(nominal, s, out / "lenses")) for s in range(1, a.draws + 1)]
