@@ -26,7 +26,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-pytestmark = pytest.mark.mitsuba
+pytestmark = [pytest.mark.slow, pytest.mark.mitsuba]
 
 HHCAL = Path(sys.executable).with_name("hhcal")
 SIZE = (256, 256)

@@ -350,9 +350,10 @@ def test_gate_central_visibly_worse_than_ame_in_the_hh_field_on_pancam_strong(st
 
 
 def test_gate_a_truth_no_model_matches_shows_errors_noise_cannot_explain(wobble_truth, figure_cache):
-    """Measured 6.5x the noise bound for AME with the edge-model detector (README); with the
-    cornerSubPix-only detector (0.06 px corners) it was 2.4x: AME's pupil and HH terms absorbed most of
-    the ripple within that noise."""
+    """Measured 8.3x the noise bound for AME (central 286x), the bound at the detector's own sigma_px
+    (0.018 px); 6.5x when the bound took the detector's error against truth (0.020 px), 2.4x with the
+    cornerSubPix-only detector (0.06 px corners), whose noise let AME's pupil and HH terms absorb most of
+    the ripple."""
     assert_gates_pass(wobble_truth, figure_cache)
 
 
