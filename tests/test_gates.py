@@ -14,6 +14,11 @@ corner noise alone explains; the frame alignment only lowers the measured error,
 conservative. A correct model must stay within K_NOISE x of it (p95 against p95); a model that
 cannot represent the truth must exceed it.
 
+The truth enters only as the reference to measure against, never into a bound: the detector's error
+against the truth must lie within K_RESID x its own sigma_px (a bias shows here), and AME's pupil
+coefficient c2 within K_Z of its std (at the detector's sigma) of the truth's (a fit without pupil
+terms claims c2 = 0 exactly).
+
 Each gate must bite: MUTATIONS break the chain in four ways (AME replaced by the central model;
 the detector's corners shifted 0.05 px radially; the truth swapped for a slightly different lens,
 c2 x 1.5; AME's pupil terms held at zero) and every mutation must fail at least one gate
@@ -57,8 +62,9 @@ REPROJ_CAP_PX = SIGMA_CAP_PX   # a calibration from ~1000 corners must predict a
                                # than one corner is measured
 ALPHA = 0.01               # the nested test's level: on a central truth it rejects "no pupil" with
                            # this probability when the fit reaches the noise
-HF_RATIO, REPROJ_RATIO = 3.0, 5.0   # pancam_strong: the central model's HF misfit (1.4 px) against
-                                    # AME's noise floor (0.02 px) is ~60x; 3x and 5x leave room
+HF_RATIO, REPROJ_RATIO = 3.0, 5.0   # "visibly worse": two fits that both reach the noise differ by
+                                    # less than K_RESID in residual and K_NOISE in 1 m p95; twice
+                                    # K_RESID, and K_NOISE + 2, are beyond what noise explains
 K_Z = 3.0                  # a fitted parameter of an exact model lies within 3 std of the truth
 RADIAL_BIAS_PX = 0.05
 FIELD_QUANTILE = 0.99      # the calibrated field: this quantile of the fitted corners' true zenith
