@@ -200,7 +200,8 @@ def run_lens(label, lens_file, cfg0, orders, out, quiet, reuse=False):
                 row["pupil_max_diff_mm"] = float(np.nanmax(np.abs(mc[inside] - curves["truth"][inside])))
                 row["pupil_edge_fit_mm"] = float(mc[inside][~np.isnan(mc[inside])][-1])
                 row["pupil_edge_truth_mm"] = float(curves["truth"][inside][-1])
-            row["params"] = (summary.get("params") or {}).get(model) if order == orders[0] else None
+            # parameter uncertainties: the fit's values and one-sigma std (nikkor6.json)
+            row["params"] = {"value": lens.param_dict(), "std": dict(f.get("std") or {})}
             rows.append(row)
     return rows, zen, curves
 

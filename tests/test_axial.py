@@ -136,3 +136,26 @@ def test_lens_file_errors_are_one_line(tmp_path):
         lm.loads(bad)
     with pytest.raises(lm.LensFileError, match="missing key axial.pupil"):
         lm.loads("\n".join(line for line in text.splitlines() if not line.startswith("pupil")))
+
+
+def test_pose_refit_of_a_moving_pupil_lands_on_the_true_poses(poses):
+    """calib.fit_poses with the axial truth fixed, on its exact corners of near (0.3-0.6 m) and far boards:
+    the poses it returns are the true ones. The central closed-form start alone (every ray through one
+    point) leaves a corner of this set outside the lens's valid range, where the solver cannot start."""
+    from calib.init_poses import poses_from_rays
+    from calib.problem import BundleProblem, observations_from_table
+
+    wide = _truth([6.0e-5, 1.0e-10, 0.0])
+    corners = corners_for(wide, poses, None, 0.0, inner=(7, 5), square_mm=40.0)
+    # the same lens declared to 1 degree beyond the outermost corner's ray, as a calibrated lens is (5 there)
+    edge = float(wide.zenith_deg_of_pixel(corners[["u", "v"]].to_numpy()).max())
+    truth = lm.AxialModel(SIZE, wide.center, wide.affine, POLY, wide.pupil, edge + 1.0)
+    obs = observations_from_table(corners)
+    rv, tv = poses_from_rays(obs.view, obs.Xb, truth.unproject(obs.uv).direction, obs.n_views)
+    _, ok = truth.project(BundleProblem(obs, None, 0).points(np.hstack([rv, tv]).ravel()))
+    assert not ok.all()
+    got, resid = calib.fit_poses(truth, corners)
+    want = poses.set_index("pose").loc[got["pose"]]
+    np.testing.assert_allclose(got[["tx", "ty", "tz"]].to_numpy(), want[["tx", "ty", "tz"]].to_numpy(), atol=1e-5)
+    np.testing.assert_allclose(got[["rx", "ry", "rz"]].to_numpy(), want[["rx", "ry", "rz"]].to_numpy(), atol=1e-8)
+    assert np.abs(resid[["du", "dv"]].to_numpy()).max() < 1e-6

@@ -157,12 +157,35 @@ def carry(x, names_from, names_to):
     return np.concatenate([out, x[k:]])
 
 
+def onto_ray_lines(view, Xb, rays, rv, tv, n_views, iters=50):
+    """Poses of a non-central lens's views from the central closed form: each board point moved to
+    the nearest point of its own ray line, the board refitted rigidly (Kabsch) to those points,
+    repeated. The closed form ignores the rays' origins, which for near boards and a pupil that
+    moves tens of mm can leave a corner outside the lens's valid range, where no solver can start
+    (issue 15: held-out poses of the traced Nikkor's AME and axial fits)."""
+    from common.rotations import kabsch, matrix_to_rodrigues, rodrigues_to_matrix
+
+    R, t = rodrigues_to_matrix(rv), np.array(tv, dtype=np.float64, copy=True)
+    o, d = rays.origin, rays.direction
+    for _ in range(iters):
+        P = np.einsum("nij,nj->ni", R[view], Xb) + t[view]
+        Q = o + np.sum((P - o) * d, -1)[:, None] * d
+        for k in range(n_views):
+            m = view == k
+            cx, cq = Xb[m].mean(0), Q[m].mean(0)
+            R[k] = kabsch(Xb[m] - cx, Q[m] - cq)
+            t[k] = cq - R[k] @ cx
+    return matrix_to_rodrigues(R), t
+
+
 def refit_poses(lens, obs, opts):
     """Poses of every view with the lens fixed: closed form from the rays, then LM (poses only)."""
     rays = lens.unproject(obs.uv)
     if not rays.valid.all():
         raise CalibError(f"{int((~rays.valid).sum())} corners lie outside the lens's valid image region")
     rv, tv = poses_from_rays(obs.view, obs.Xb, rays.direction, obs.n_views)
+    if not lens.central:        # the closed form takes every ray through one point
+        rv, tv = onto_ray_lines(obs.view, obs.Xb, rays, rv, tv, obs.n_views)
     intr = lens.params
     make = lambda p: lens       # noqa: E731  (intrinsics fixed)
     prob = BundleProblem(obs, make, intr.size)
