@@ -24,7 +24,7 @@ synth-bench: $(STAMP)
 
 # issue 15: the traced Fisheye-Nikkor 6 mm as the truth (scenes/nikkor6.toml; needs ../shared):
 # ocam orders 4-8, kb, AME, axial on the symmetric lens and 5 tolerance draws, rendered, then on
-# exact projections with 0.3 px Gaussian noise (about 20 minutes on 2 cores)
+# exact projections with 0.3 px Gaussian noise (about 12 minutes on 2 cores: 10 rendered, 2.5 noise)
 nikkor-bench: $(STAMP)
 	$(PY) -m benchmarks.bench_nikkor --out reports/out/nikkor6
 	$(PY) -m benchmarks.bench_nikkor --out reports/out/nikkor6-noise --corners truth --noise-px 0.3
