@@ -56,9 +56,19 @@ def fit_poses(lens, corners, **options):
     """Intrinsics fixed, every view's pose re-fitted: (poses_df, residuals_df) (held-out evaluation)."""
     opts = Options.from_kwargs(options)
     table = check_corners(corners, lens.image_size, min_views=1, intrinsics=False)
+    # A held-out corner beyond the fitted lens's declared image circle has no ray to fit a pose
+    # to: it is left out and counted (residuals.attrs["outside_field"]), not a crash of the study.
+    inside = lens.unproject(table[["u", "v"]].to_numpy(np.float64)).valid
+    if not inside.any():
+        raise CalibError(f"none of the {len(table)} corners lies inside the lens's declared image circle "
+                         f"(max zenith {lens.max_zenith_deg:g} deg)")
+    if not inside.all():
+        table = check_corners(table[inside], lens.image_size, min_views=1, intrinsics=False)
     obs = observations_from_table(table)
     prob, res = refit_poses(lens, obs, opts)
     if not res.converged and not opts.allow_unconverged:
         raise CalibError(f"pose fit did not converge: {res.message}")
     P = prob.points(res.x)
-    return poses_frame(obs, prob, res.x), residuals_frame(table, obs, lens, res.residuals, P)
+    residuals = residuals_frame(table, obs, lens, res.residuals, P)
+    residuals.attrs["outside_field"] = int((~inside).sum())
+    return poses_frame(obs, prob, res.x), residuals

@@ -44,7 +44,9 @@ class CalibResult:
 def declared_lens(final_model, work, intr, obs_zenith_max):
     """The fitted lens with a declared image circle: observed zenith + 5 deg, inside the monotonic range."""
     zen = min(obs_zenith_max + 5.0, work.monotonic_zenith_deg() - 1e-6, 180.0)
-    zen = np.floor(zen * 100) / 100
+    # rounded down to 1e-6 deg, not 0.01: where the monotonic limit binds just past the outermost
+    # corner, a coarser floor declared a circle that left out a corner the lens was fitted to
+    zen = np.floor(zen * 1e6) / 1e6
     for _ in range(20):
         try:
             return final_model(intr, zen)

@@ -311,9 +311,12 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     _progress(f"calibrate {judge} ({len(train)} corners, {train['pose'].nunique()} poses)", quiet)
     first, train, rejected = fit_rejecting_outliers(lambda c: fit(judge, c), train, cfg.outlier_sigma)
     t_judge = time.perf_counter() - t1
+    outside_field = {"corners": 0}  # held-out corners beyond the fitted lens's declared circle: no ray to fit
     if len(held):       # held-out corners get the same screening, with their poses re-fitted
         def refit_poses(c):
-            return types.SimpleNamespace(residuals=calib.fit_poses(first.lens, c)[1])
+            r = calib.fit_poses(first.lens, c)[1]
+            outside_field["corners"] = r.attrs.get("outside_field", 0)
+            return types.SimpleNamespace(residuals=r)
 
         _, held, held_rejected = fit_rejecting_outliers(refit_poses, held, cfg.outlier_sigma)
         rejected = pd.concat([rejected, held_rejected], ignore_index=True)
@@ -345,7 +348,7 @@ def run_study(cfg: StudyConfig, out_dir, *, quiet: bool = False, return_results:
     summary["detector"] = detector
     summary["outliers"] = outliers
     summary["held_out_split"] = {"every": cfg.held_out_every, "views": int(held["pose"].nunique()),
-                                 "corners": int(len(held))}
+                                 "corners": int(len(held)), "outside_field": int(outside_field["corners"])}
     summary["study"] = dataclasses.asdict(cfg) | {"scene": scene.to_dict(), "lens": lens.name}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=json_default) + "\n")
     return (summary, fitted) if return_results else summary

@@ -198,6 +198,23 @@ def test_cli_writes_lens_poses_residuals_and_poses_refit(tmp_path, capsys):
     assert "outside" in capsys.readouterr().err
 
 
+def test_held_out_corners_beyond_the_declared_circle_are_left_out_and_counted():
+    """A study's held-out boards may reach past the field the fit declared: those corners have no
+    ray; the pose refit uses the rest and says how many it left out (it used to stop the study)."""
+    truth = example_lens("ocam")
+    _, fresh = synthetic_set(truth, 6, 5, noise_px=0.0)
+    zen = truth.zenith_deg_of_pixel(fresh[["u", "v"]].to_numpy(float))
+    limit = float(np.quantile(zen, 0.8))            # a declared circle that leaves out a fifth of them
+    narrow = truth.with_params(truth.params, max_zenith_deg=limit)
+    poses, resid = calib.fit_poses(narrow, fresh)
+    expect_out = int((zen > limit).sum())           # counted from the truth, independently of the lens's mask
+    assert expect_out > 0 and abs(resid.attrs["outside_field"] - expect_out) <= 1     # a corner on the rim
+    assert len(resid) == len(fresh) - resid.attrs["outside_field"]
+    assert np.sqrt(np.mean(resid[["du", "dv"]].to_numpy() ** 2)) < 1e-6     # exact corners, exact lens
+    with pytest.raises(calib.CalibError, match="none of the"):
+        calib.fit_poses(truth.with_params(truth.params, max_zenith_deg=float(zen.min()) * 0.5), fresh)
+
+
 # --- the same optimum as OpenCV on its own models --------------------------------------------
 
 def _views(corners):

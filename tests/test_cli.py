@@ -390,11 +390,14 @@ def test_compare_writes_its_tables_and_a_lens_against_itself_has_no_error(work, 
 def test_bench_with_a_tiny_config(work):
     cfg = work / "bench_tiny.toml"
     cfg.write_text('lens = "pancam_like@0.125"\nscene = "tiny.toml"\ncorners = "truth"\nnoise_px = 0.05\n'
-                   'held_out_every = 0\nmodels = ["ocam", "ame"]\n')
+                   'held_out_every = 3\nmodels = ["ocam", "ame"]\n')
     out = work / "bench"
     _, stdout, _, _ = hhcal("bench", "--config", cfg, "--out", out, "--quiet")
     assert f"report: {out / 'report.md'}" in stdout
     s = json.loads((out / "summary.json").read_text())
+    # held-out boards reaching past the fitted lens's declared circle are counted, not a crash
+    split = s["held_out_split"]
+    assert split["every"] == 3 and split["views"] >= 1 and 0 <= split["outside_field"] < split["corners"]
     assert (out / "report.md").is_file() and (out / "ocam.toml").is_file() and (out / "ame.toml").is_file()
     assert {"ocam", "ame"} <= set(s["ray_error"]) and "rms_ame" in s and "rms_central" in s
     # the fitted corners are the truth (an AME lens) plus 0.05 px noise: AME, the exact model, leaves that
