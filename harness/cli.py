@@ -145,9 +145,17 @@ def _module(mods) -> str | None:
     return None
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (its default prints the whole usage block above it)."""
+
+    def error(self, message):
+        print(f"{self.prog}: error: {message.splitlines()[0]} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser(only: str | None = None, every: bool = False):
     """The parser with the arguments of subcommand `only` (every: of all of them)."""
-    parser = argparse.ArgumentParser(prog="hhcal", description="hyper-hemispherical lens calibration harness")
+    parser = _Parser(prog="hhcal", description="hyper-hemispherical lens calibration harness")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (mods, help_) in STAGES.items():
         mod = _module(mods)

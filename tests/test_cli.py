@@ -483,9 +483,11 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(bad_runs, case):
 
 
 def test_a_bad_option_is_exit_2_and_writes_nothing(tmp_path):
-    """argparse's own errors: exit 2, the error on the last line (argparse prints its usage above it)."""
+    """argparse's own errors: exit 2 and one line (argparse's default prints its usage block above it)."""
     rc, _, stderr, _ = hhcal("calibrate", "x.csv", "--model", "nope", "--image-size", 1, 1, cwd=tmp_path, check=False)
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
-    assert rc == 2 and lines[-1].startswith("hhcal calibrate: error:") and "invalid choice" in lines[-1]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("hhcal calibrate: error:") and "invalid choice" in lines[0]
+    rc, _, stderr, _ = hhcal(cwd=tmp_path, check=False)          # no subcommand at all
+    assert rc == 2 and len(stderr.strip().splitlines()) == 1 and "required" in stderr
     assert "Traceback" not in stderr
     assert not list(tmp_path.iterdir())
