@@ -24,12 +24,7 @@ Extensions (all optional, so the shared file reads as it is):
 - [sensor]: decenter_mm = [dx, dy]; tilt_arcmin = [ax, ay] of the image plane.
 - [draw]: metadata of a tolerance draw (seed, base, ...), kept as it is.
 
-Placement: a surface's own frame is its vertex moved by its decentre, then rotated about that
-point by R = Ry(ay) Rx(ax) (tilt about x first, then about y; positive angles by the right-hand
-rule). A group moves its surfaces rigidly the same way about the vertex of its first row (the
-sensor about the image point on the axis). So a point x in a surface's local frame sits at
-    x_lens = P_g + D_g + R_g (V + D_s + R_s x - P_g)
-with V = (0, 0, z_vertex), D = (dx, dy, 0), P_g = (0, 0, z_first_vertex_of_the_group).
+Where each row sits (its frame in lens coordinates): placement.py.
 """
 from __future__ import annotations
 
@@ -41,13 +36,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import LensFileError, read_text
+from .trace import check_chief_ray
 
 KINDS = ("glass", "stop", "filter")
 _TOP_KEYS = {"name", "source", "units", "f_number", "full_field_deg", "surfaces", "groups", "sensor", "draw"}
 _EXTRA_KEYS = {"conic", "asphere", "decenter_mm", "tilt_arcmin"}
 _GROUP_KEYS = {"surfaces", "decenter_mm", "tilt_arcmin"}
 _SENSOR_KEYS = {"decenter_mm", "tilt_arcmin"}
-ARCMIN = math.pi / (180.0 * 60.0)
 
 
 def _num(v, what: str, positive=False, nonneg=False) -> float:
@@ -257,19 +252,6 @@ def validate(p: Prescription) -> None:
         raise LensFileError(f"units must be \"mm\", got {p.units!r}")
 
 
-def check_chief_ray(p: Prescription, field_deg: float | None = None, clip: bool = False) -> None:
-    """The meridional chief rays must cross the stop centre and reach the image up to field_deg
-    (default: the design's half field, full_field_deg / 2, else 1 deg): LensFileError naming the
-    surface where they are lost otherwise."""
-    from .trace import chief_ray_report
-
-    if field_deg is None:
-        field_deg = p.full_field_deg / 2 if p.full_field_deg else 1.0
-    msg = chief_ray_report(p, field_deg, clip)
-    if msg:
-        raise LensFileError(msg)
-
-
 # --- parsing -----------------------------------------------------------------------------------
 
 def _row(i: int, row) -> Surface:
@@ -443,37 +425,3 @@ def dumps(p: Prescription) -> str:
         out += ["", "[[groups]]", f"surfaces = [{g.first}, {g.last}]", f"decenter_mm = {_toml_value(list(g.decenter))}",
                 f"tilt_arcmin = {_toml_value(list(g.tilt))}"]
     return "\n".join(out) + "\n"
-
-
-# --- placement: each row's frame in lens coordinates ---------------------------------------------
-
-def rotation(tilt_arcmin) -> np.ndarray:
-    """R = Ry(ay) Rx(ax), angles in arcmin (tilt about x first, then about y)."""
-    ax, ay = (float(a) * ARCMIN for a in tilt_arcmin)
-    cx, sx, cy, sy = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay)
-    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
-    Ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
-    return Ry @ Rx
-
-
-def frames(p: Prescription, image_z: float):
-    """(R, T) per row and for the sensor: x_lens = R x_local + T (see the module docstring)."""
-    z = p.vertices
-    out = []
-    group_of = {}
-    for g in p.groups:
-        for i in range(g.first - 1, g.last):
-            group_of[i] = g
-    for i, s in enumerate(p.surfaces):
-        R = rotation(s.tilt)
-        T = np.array([s.decenter[0], s.decenter[1], z[i]])
-        g = group_of.get(i)
-        if g is not None:
-            Rg = rotation(g.tilt)
-            P = np.array([0.0, 0.0, z[g.first - 1]])
-            T = P + np.array([g.decenter[0], g.decenter[1], 0.0]) + Rg @ (T - P)
-            R = Rg @ R
-        out.append((R, T))
-    Rs = rotation(p.sensor_tilt)
-    Ts = np.array([p.sensor_decenter[0], p.sensor_decenter[1], image_z])
-    return out, (Rs, Ts)

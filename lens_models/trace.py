@@ -2,7 +2,7 @@
 
 Rays are tuples of components (x, y, z) of numpy arrays or Dr.Jit Floats, in lens
 coordinates (z from the vertex of row 1 toward the image, mm). Each surface is met in its own
-frame (prescription.frames): a quadric c (x^2 + y^2 + (1 + k) z^2) - 2 z = 0 (sphere: k = 0,
+frame (placement.frames): a quadric c (x^2 + y^2 + (1 + k) z^2) - 2 z = 0 (sphere: k = 0,
 plane: c = 0), solved in closed form on the sheet that holds the vertex ((1 + k) c z < 1, the
 cap nearest the vertex for a sphere), then, for even-asphere terms, refined by Newton from that
 root; Snell's law with nd. A ray that misses a surface, is totally internally reflected, or
@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import LensFileError
 from .ops import NUMPY
-from .prescription import Prescription, frames
+from .placement import frames
 
 _ASPH_NEWTON = 6        # Newton steps on an even asphere from its conic root
 
@@ -218,9 +218,9 @@ def step(s: _Surf, p, d, valid, frame, ops, reverse: bool, why=None):
 
 
 class System:
-    """A prescription compiled for tracing, with its image plane and sensor placement."""
+    """A prescription (prescription.Prescription) compiled for tracing, with its image plane and sensor placement."""
 
-    def __init__(self, presc: Prescription, image_shift_mm: float = 0.0, clip: bool = False):
+    def __init__(self, presc, image_shift_mm: float = 0.0, clip: bool = False):
         self.presc = presc
         self.image_z = presc.paraxial_image_z() + float(image_shift_mm)
         fr, (Rs, Ts) = frames(presc, self.image_z)
@@ -294,7 +294,7 @@ def _first_failure(why) -> str:
     return "is lost"
 
 
-def chief_ray_report(presc: Prescription, field_deg: float = 1.0, clip: bool = False) -> str:
+def chief_ray_report(presc, field_deg: float = 1.0, clip: bool = False) -> str:
     """'' if the meridional chief rays reach field_deg (deg) both from object space to the stop
     centre and from there to the image, else a one-line reason naming the surface."""
     try:
@@ -322,10 +322,21 @@ def chief_ray_report(presc: Prescription, field_deg: float = 1.0, clip: bool = F
             f"{reached:.2f} deg it {_first_failure(why)}")
 
 
+def check_chief_ray(p, field_deg: float | None = None, clip: bool = False) -> None:
+    """The meridional chief rays must cross the stop centre and reach the image up to field_deg
+    (default: the design's half field, full_field_deg / 2, else 1 deg): LensFileError naming the
+    surface where they are lost otherwise."""
+    if field_deg is None:
+        field_deg = p.full_field_deg / 2 if p.full_field_deg else 1.0
+    msg = chief_ray_report(p, field_deg, clip)
+    if msg:
+        raise LensFileError(msg)
+
+
 def lost_reason(sysm: System, wx, wy, backward: bool) -> str:
     why = []
     (sysm.to_object if backward else sysm.to_sensor)(np.atleast_1d(wx), np.atleast_1d(wy), NUMPY, why)
     return _first_failure(why)
 
 
-__all__ = ["System", "Frame", "LENS", "step", "change_frame", "to_lens", "chief_ray_report", "LensFileError"]
+__all__ = ["System", "Frame", "LENS", "step", "change_frame", "to_lens", "chief_ray_report", "check_chief_ray", "LensFileError"]

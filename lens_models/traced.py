@@ -53,7 +53,7 @@ from .errors import LensFileError
 from .ops import NUMPY
 from .prescription import Prescription
 from .radial import RadialModel
-from .trace import System, lost_reason
+from .trace import System, check_chief_ray, lost_reason
 
 SAMPLINGS = ("chief", "aperture")
 TABLE_KEYS = {"prescription", "prescription_sha256", "pixel_pitch_mm", "image_plane_shift_mm", "sampling", "f_number",
@@ -199,7 +199,7 @@ class TracedModel(LensModel):
         if self.focus_mm is not None:
             shift = prescription.focus_shift(self.focus_mm)
         self.shift = shift            # the one in force
-        presc_mod.check_chief_ray(prescription, self.max_zenith_deg, self.clip)
+        check_chief_ray(prescription, self.max_zenith_deg, self.clip)
         self.system = System(prescription, shift, self.clip)
         self.symmetric = prescription.symmetric
         self.nominal_system = self.system if self.symmetric else System(prescription.nominal(), shift, self.clip)

@@ -21,7 +21,7 @@ import lens_models as lm
 from lens_models import prescription as P
 from lens_models import tolerance
 from lens_models.ops import NUMPY, DrJitOps
-from lens_models.prescription import frames
+from lens_models.placement import frames
 from lens_models.trace import LENS, System, step, to_lens
 from lens_models.traced import TracedModel, _meridional
 
@@ -370,7 +370,7 @@ def test_render_table_of_a_draw_equals_its_full_trace(draw, rng):
 
 def optiland_optic(sysm):
     """The prescription in optiland, every surface at its absolute place (x, y, z, rx, ry, rz: its
-    globalize is Rz Ry Rx then the shift, the convention of prescription.rotation with rz = 0)."""
+    globalize is Rz Ry Rx then the shift, the convention of placement.rotation with rz = 0)."""
     from optiland.materials import IdealMaterial
     from optiland.optic import Optic
     from scipy.spatial.transform import Rotation
@@ -431,7 +431,7 @@ def test_optiland_traces_the_same_rays(which, presc, lens, drawn, rng):
     tol 1e-13: at its default 1e-10 its hits lie 7e-7 mm off its own surface). The draw's placement goes over as
     each surface's absolute frame (x, y, z, rx, ry, rz), so optiland checks the tracing in tilted
     frames and our rotation convention against its own; the group-pivot composition is
-    prescription.frames (checked in test_group_placement_is_rigid)."""
+    placement.frames (checked in test_group_placement_is_rigid)."""
     pytest.importorskip("optiland")
     if which == "asphere":       # a conic and even-asphere terms on row 13, through the Newton path
         s = list(presc.surfaces)
