@@ -70,7 +70,11 @@ def from_dict(d: dict, source: str = "lens", check: bool = True):
     size = tuple(int(x) for x in size)
     mz = float(file_floats(need(d, "max_zenith_deg"), "max_zenith_deg", 1)[0])
     common = dict(max_zenith_deg=mz, name=str(d.get("name", "")), fit=d.get("fit"), check=check)
-    return build(d, tab, size, common, source=source)
+    m = build(d, tab, size, common, source=source)
+    c = getattr(m, "center", None)      # every model here maps its optical axis into the image
+    if check and c is not None and not m.in_sensor(np.asarray(c, dtype=np.float64)):
+        raise LensFileError(f"center ({c[0]:g}, {c[1]:g}) lies outside the {size[0]}x{size[1]} image")
+    return m
 
 
 def to_dict(m) -> dict:

@@ -19,6 +19,7 @@ import pandas as pd
 import pytest
 
 import lens_models as lm
+from common import tomlw
 from common.atomic import atomic_write_text
 from common.errors import HhcalError
 from conftest import ROOT
@@ -349,10 +350,12 @@ def test_bad_scene_values_are_refused(change, why, tmp_path, capsys):
 def test_a_lens_centre_off_the_image_is_refused(tmp_path, capsys):
     d = lm.to_dict(lm.resolve(LENS))
     d["center"] = [5000.0, 5000.0]
-    lm.save(lm.from_dict(d), tmp_path / "far.toml")
+    (tmp_path / "far.toml").write_text(tomlw.dumps(d))      # by hand: the lens writer refuses it too
     rc = hhcal(["render", "--lens", str(tmp_path / "far.toml"), "--scene", str(write_scene(tmp_path / "s.toml")),
                 "--out", str(tmp_path / "d"), "--quiet"])
-    one_error_line(capsys, rc, "centre (5000, 5000)", "outside")
+    one_error_line(capsys, rc, "center (5000, 5000)", "outside")
+    rc = hhcal(["lens", str(tmp_path / "far.toml")])
+    one_error_line(capsys, rc, "center (5000, 5000)", "outside")
 
 
 @pytest.mark.parametrize("line, key", [

@@ -326,6 +326,7 @@ c2 = -9.017e-5
     (lambda s: s.replace("[ame]", "[ame"), "not valid TOML"),
     (lambda s: s.replace("affine = [1.0, 0.0, 0.0]", "affine = [0.0, 0.0, 0.0]"), "singular"),
     (lambda s: s.replace("max_zenith_deg = 135.0", "max_zenith_deg = 179.0"), "zenith map"),
+    (lambda s: s.replace("center = [1023.5, 1023.5]", "center = [5000.0, 5000.0]"), "lies outside the 2048x2048 image"),
 ])
 def test_bad_lens_files_rejected_with_reason(edit, reason, tmp_path):
     f = tmp_path / "bad.toml"
