@@ -20,10 +20,11 @@ import pytest
 import lens_models as lm
 from lens_models import prescription as P
 from lens_models import tolerance
+from lens_models.chief_ray_table import meridional as _meridional
 from lens_models.ops import NUMPY, DrJitOps
 from lens_models.placement import frames
 from lens_models.trace import LENS, System, step, to_lens
-from lens_models.traced import TracedModel, _meridional
+from lens_models.traced import TracedModel
 
 from conftest import SHARED
 
