@@ -18,6 +18,7 @@ from .errors import LensFileError
 from .ops import NUMPY
 from .radial import RadialModel
 from .trace import System, lost_reason
+from .truth_lens import NoParams
 
 _TABLE_NODES = 1025            # rho nodes of the chief-ray table (measured error: see tests/test_traced.py)
 _SCAN = 4001                   # w scan of the meridional chief rays when a lens is built
@@ -56,10 +57,8 @@ class Spline:
 
 
 
-class ChiefTable(RadialModel):
+class ChiefTable(NoParams, RadialModel):
     """The meridional chief rays of a symmetric prescription as a radial lens (identity affine)."""
-
-    calibratable = False
 
     def __init__(self, image_size, center, max_zenith_deg, rho, zenith_rad, z_o, name="", check=True):
         super().__init__(image_size, center, (1.0, 0.0, 0.0), max_zenith_deg, name, None, check)
@@ -67,12 +66,6 @@ class ChiefTable(RadialModel):
         self._zen = Spline(rho, zenith_rad, -1)
         self._zo = Spline(rho, z_o, +1)
         self._finish(check)
-
-    param_names = ()
-
-    @property
-    def params(self):
-        return np.zeros(0)
 
     def meridian(self, rho, ops=NUMPY):
         zen = self._zen(rho, ops)
@@ -101,18 +94,23 @@ def meridional(sysm: System, w):
     return xs, zen, zo, ok_i & ok_o
 
 
+def bisect_w(sysm: System, which: int, target, w_lo, w_hi, steps: int):
+    """Stop directions w in [w_lo, w_hi] where the meridional chief rays' quantity `which` (0: image
+    height, 1: zenith; both increase with w) reaches target: vectorised bisection, steps halvings."""
+    lo = np.full(target.shape, w_lo)
+    hi = np.full(target.shape, w_hi)
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        below = meridional(sysm, mid)[which] < target
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
 def w_of_h(sysm: System, h, w_lo, w_hi):
     """Invert the (increasing) meridional map w -> h on [w_lo, w_hi] (vectorised bisection + Newton)."""
     h = np.asarray(h, dtype=np.float64)
-    lo = np.full(h.shape, w_lo)
-    hi = np.full(h.shape, w_hi)
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        hm, _, _, _ = meridional(sysm, mid)
-        below = hm < h
-        lo = np.where(below, mid, lo)
-        hi = np.where(below, hi, mid)
-    w = 0.5 * (lo + hi)
+    w = bisect_w(sysm, 0, h, w_lo, w_hi, 30)
     for _ in range(4):
         e = 1e-7
         h0, _, _, _ = meridional(sysm, w)
@@ -172,4 +170,4 @@ def build(sysm: System, image_size, center, max_zenith_deg: float, pitch: float,
     return table, Spline(rho * pitch, g, +1), float(w_end)
 
 
-__all__ = ["Spline", "ChiefTable", "meridional", "w_of_h", "build"]
+__all__ = ["Spline", "ChiefTable", "meridional", "bisect_w", "w_of_h", "build"]

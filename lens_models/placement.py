@@ -28,8 +28,9 @@ def rotation(tilt_arcmin) -> np.ndarray:
     return Ry @ Rx
 
 
-def frames(p: Prescription, image_z: float):
-    """(R, T) per row and for the sensor: x_lens = R x_local + T (see the module docstring)."""
+def frames(p, image_z: float):
+    """(R, T) per row of prescription p (a prescription.Prescription) and for the sensor:
+    x_lens = R x_local + T (see the module docstring)."""
     z = p.vertices
     out = []
     group_of = {}

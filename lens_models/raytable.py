@@ -12,6 +12,7 @@ from .base import central_unless_shifted, register, table_floats
 from .errors import LensFileError
 from .ops import NUMPY
 from .radial import RadialModel
+from .truth_lens import NoParams
 
 
 class _Pchip:
@@ -37,9 +38,7 @@ class _Pchip:
 
 
 @register("raytable")
-class RayTableModel(RadialModel):
-    calibratable = False
-
+class RayTableModel(NoParams, RadialModel):
     def __init__(self, image_size, center, affine, rho, zenith_deg, pupil_r, pupil_z, max_zenith_deg,
                  name="", fit=None, check=True):
         super().__init__(image_size, center, affine, max_zenith_deg, name, fit, check)
@@ -73,25 +72,15 @@ class RayTableModel(RadialModel):
             raise LensFileError(f"raytable ends at rho = {self.rho_knots[-1]:g} px (Z = {self.zenith_knots[-1]:g} deg), "
                                 f"before max_zenith_deg = {self.max_zenith_deg:g}")
 
-    param_names = ()
-
     @central_unless_shifted
     def central(self):
         return np.all(self.pupil_r_knots == 0) and np.all(self.pupil_z_knots == self.pupil_z_knots[0])
 
-    @property
-    def params(self):
-        return np.zeros(0)
-
     def with_params(self, params, check=False, max_zenith_deg=None):
-        if np.asarray(params).size:
-            raise ValueError("raytable has no parameters")
+        self.refuse_params(params, "raytable has no parameters")
         zen = self.max_zenith_deg if max_zenith_deg is None else max_zenith_deg
         return type(self)(self.image_size, self.center, self.affine, self.rho_knots, self.zenith_knots,
                           self.pupil_r_knots, self.pupil_z_knots, zen, self.name, None, check)
-
-    def param_groups(self):
-        return {}       # a truth lens: its centre, affine and samples are not a fitted vector
 
     def meridian(self, rho, ops=NUMPY):
         zen = self._zen(rho, ops)

@@ -14,7 +14,6 @@ is traced forward to the sensor and, reversed, back to object space (`System.fro
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

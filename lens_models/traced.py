@@ -42,6 +42,7 @@ from .prescription import load as load_prescription
 from .trace import System, check_chief_ray
 from .traced_file import (SAMPLINGS, TABLE_KEYS, finite, lens_settings, positive, resolve_prescription,
                           shared_lenses_dir, to_lens_dict)
+from .truth_lens import NoParams
 
 _ITER_NUMPY = 10               # full-trace fixed-point steps in double (converges to ~1e-15 mm)
 _ITER_JIT = 2                  # in the Dr.Jit kernel (float32: 1e-3 px after one step, its floor after two)
@@ -49,8 +50,7 @@ _PROJECT_NEWTON = 8
 
 
 @register("traced")
-class TracedModel(LensModel):
-    calibratable = False
+class TracedModel(NoParams, LensModel):
     central = False
 
     def __init__(self, image_size, center, max_zenith_deg, prescription, pixel_pitch_mm, image_plane_shift_mm=0.0,
@@ -110,21 +110,11 @@ class TracedModel(LensModel):
     def affine(self):
         return np.array([1.0, 0.0, 0.0])
 
-    param_names = ()
-
-    @property
-    def params(self):
-        return np.zeros(0)
-
     def with_params(self, params, check=False, max_zenith_deg=None):
-        if np.asarray(params).size:
-            raise ValueError("traced is a truth lens: it has no parameters")
+        self.refuse_params(params, "traced is a truth lens: it has no parameters")
         if max_zenith_deg is None or float(max_zenith_deg) == self.max_zenith_deg:
             return self
         return with_prescription(self, self.prescription, max_zenith_deg=max_zenith_deg, check=check)
-
-    def param_groups(self):
-        return {}       # a truth lens: its prescription is not a fitted vector
 
     # --- unproject ------------------------------------------------------------------------------
     def unproject_components(self, u, v, ops=NUMPY):

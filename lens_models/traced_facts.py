@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .chief_ray_table import meridional
+from .chief_ray_table import bisect_w, meridional
 from .trace import System
 
 
@@ -30,15 +30,7 @@ def facts(m, fields_deg=(1, 30, 60, 90, 100, 110)):
 def w_of_field(sysm: System, w_end: float, theta):
     """Stop directions (up to w_end) of the meridional chief rays of sysm at field angles theta (rad)."""
     theta = np.atleast_1d(np.asarray(theta, dtype=np.float64))
-    lo = np.zeros(theta.shape)
-    hi = np.full(theta.shape, w_end)
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        _, zen, _, _ = meridional(sysm, mid)
-        below = zen < theta
-        lo = np.where(below, mid, lo)
-        hi = np.where(below, hi, mid)
-    return 0.5 * (lo + hi)
+    return bisect_w(sysm, 1, theta, 0.0, w_end, 60)
 
 
 def caustic(sysm: System, w, eps=1e-6):

@@ -12,7 +12,6 @@ import math
 import os
 import warnings
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +19,6 @@ import pytest
 import lens_models as lm
 from lens_models import prescription as P
 from lens_models import tolerance
-from lens_models.chief_ray_table import meridional as _meridional
 from lens_models.ops import NUMPY, DrJitOps
 from lens_models.placement import frames
 from lens_models.trace import LENS, System, step, to_lens
