@@ -13,7 +13,7 @@ from .base import central_unless_shifted, file_floats, need, register, table_flo
 from .errors import LensFileError
 from .ops import NUMPY
 from .poly import horner, horner_d, powers
-from .radial import RadialModel
+from .radial import RadialModel, ocam_poly
 
 EXTRA = ("z_a", "b2", "c2", "h3", "h4")
 
@@ -24,11 +24,7 @@ class AmeModel(RadialModel):
     def __init__(self, image_size, center, affine, poly, rho_s, hh, z_a, b2, c2, max_zenith_deg,
                  name="", fit=None, check=True):
         super().__init__(image_size, center, affine, max_zenith_deg, name, fit, check)
-        self.poly = np.array(poly, dtype=np.float64).ravel()
-        if self.poly.size < 2:
-            raise LensFileError("poly needs at least a0 and a1")
-        if not (self.poly[0] < 0):
-            raise LensFileError(f"poly a0 must be negative (boresight along +z, SPEC 2.1), got {self.poly[0]:g}")
+        self.poly = ocam_poly(poly)
         self.rho_s = float(rho_s)
         if not (self.rho_s > 0):
             raise LensFileError(f"ame.rho_s must be positive, got {rho_s}")

@@ -24,7 +24,7 @@ from .base import central_unless_shifted, file_floats, need, register, table_flo
 from .errors import LensFileError
 from .ops import NUMPY
 from .poly import horner, horner_d, powers
-from .radial import RadialModel
+from .radial import RadialModel, ocam_poly
 
 TABLE = "axial"
 
@@ -34,11 +34,7 @@ class AxialModel(RadialModel):
 
     def __init__(self, image_size, center, affine, poly, pupil, max_zenith_deg, name="", fit=None, check=True):
         super().__init__(image_size, center, affine, max_zenith_deg, name, fit, check)
-        self.poly = np.array(poly, dtype=np.float64).ravel()
-        if self.poly.size < 2:
-            raise LensFileError("poly needs at least a0 and a1")
-        if not (self.poly[0] < 0):
-            raise LensFileError(f"poly a0 must be negative (boresight along +z, SPEC 2.1), got {self.poly[0]:g}")
+        self.poly = ocam_poly(poly)
         self.pupil = np.array(pupil, dtype=np.float64).ravel()
         if self.pupil.size < 1:
             raise LensFileError("axial.pupil needs at least one coefficient (z1 of z_o = z1 rho^2 + ...)")

@@ -254,6 +254,14 @@ def point_zenith_deg(P) -> np.ndarray:
     return np.degrees(np.arctan2(np.hypot(P[..., 0], P[..., 1]), P[..., 2]))
 
 
+def flat_points(p):
+    """Camera-frame points (..., 3) as float64: (the leading shape, X, Y, Z flattened, finite) for
+    a model's project."""
+    p = np.asarray(p, dtype=np.float64)
+    X, Y, Z = (p[..., i].ravel() for i in range(3))
+    return p.shape[:-1], X, Y, Z, np.isfinite(X) & np.isfinite(Y) & np.isfinite(Z)
+
+
 def newton_increasing(fun: Callable, x0, lo, hi, tol: float, max_iter: int = 80):
     """Vectorised safeguarded Newton for h(x) = 0 with h increasing on [lo, hi].
 

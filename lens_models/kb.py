@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import LensModel, file_floats, need, newton_increasing, register, table_float, table_floats
-from .errors import LensFileError
+from .base import flat_points, newton_increasing, register
+from .focal import FocalModel
 from .ops import NUMPY
 
 
@@ -23,42 +23,28 @@ def _theta_d1(k, th):
 
 
 @register("kb")
-class KbModel(LensModel):
+class KbModel(FocalModel):
     param_names = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
+    dist_key = "k"
 
     def __init__(self, image_size, center, fx, fy, k, max_zenith_deg, name="", fit=None, check=True):
         super().__init__(image_size, max_zenith_deg, name, fit)
-        self.center = np.array(center, dtype=np.float64).reshape(2)
-        self.fx, self.fy = float(fx), float(fy)
-        if not (self.fx > 0 and self.fy > 0):
-            raise LensFileError(f"kb.fx and kb.fy must be positive, got {fx}, {fy}")
-        self.k = np.array(k, dtype=np.float64).reshape(4)
-        self.k_list = [float(x) for x in self.k]
-        zmax = np.radians(self.max_zenith_deg)
-        th = np.linspace(0.0, zmax, 4097)
-        bad = np.nonzero(~(_theta_d1(self.k, th) > 0))[0]
-        self.problem = None
-        if bad.size:
-            k0 = bad[0]
-            self.problem = (f"zenith map not monotonic: theta_d stops increasing at theta = {np.degrees(th[k0]):.2f} deg "
-                            f"(rho = {self.fx * _theta_d(self.k, th[k0]):.1f} px), before max_zenith_deg = {self.max_zenith_deg:g}")
-            if check:
-                raise LensFileError(self.problem)
-            zmax = th[max(k0 - 1, 0)]
-        self.theta_max = float(zmax)
+        self._set_focal(center, fx, fy, k)
+        th = np.linspace(0.0, np.radians(self.max_zenith_deg), 4097)
+        self.theta_max = self._monotonic_end(
+            th, _theta_d1(self.k, th),
+            lambda k0: (f"theta_d stops increasing at theta = {np.degrees(th[k0]):.2f} deg "
+                        f"(rho = {self.fx * _theta_d(self.k, th[k0]):.1f} px)"), check)
         self.td_max = float(_theta_d(self.k, self.theta_max))
 
     @property
-    def params(self):
-        return np.concatenate([[self.fx, self.fy], self.center, self.k])
+    def k(self):
+        """k1..k4 (the distortion vector under its OpenCV name)."""
+        return self.dist
 
-    def with_params(self, params, check=False, max_zenith_deg=None):
-        p = np.asarray(params, dtype=np.float64)
-        zen = self.max_zenith_deg if max_zenith_deg is None else max_zenith_deg
-        return type(self)(self.image_size, p[2:4], p[0], p[1], p[4:8], zen, self.name, None, check)
-
-    def param_groups(self):
-        return {"focal": slice(0, 2), "center": slice(2, 4), "radial": slice(4, 8)}
+    @property
+    def k_list(self):
+        return self.dist_list
 
     def monotonic_zenith_deg(self):
         return float(np.degrees(self.theta_max))
@@ -75,11 +61,6 @@ class KbModel(LensModel):
         if not (f > 0):
             return None
         return cls(image_size, center, f, f, c[1:] / f, max_zenith_deg, check=False)
-
-    def scaled(self, s):
-        s = float(s)
-        size, center, name = self._scaled_frame(s)
-        return type(self)(size, center, self.fx * s, self.fy * s, self.k, self.max_zenith_deg, name)
 
     def zenith(self, rho):
         """Zenith (deg) at radius rho measured in units of fx (rho = fx * theta_d)."""
@@ -123,10 +104,7 @@ class KbModel(LensModel):
 
     @np.errstate(invalid="ignore", over="ignore")
     def project(self, p, jac=False):
-        p = np.asarray(p, dtype=np.float64)
-        shape = p.shape[:-1]
-        X, Y, Z = (p[..., i].ravel() for i in range(3))
-        fin = np.isfinite(X) & np.isfinite(Y) & np.isfinite(Z)
+        shape, X, Y, Z, fin = flat_points(p)
         r = np.hypot(X, Y)
         th = np.arctan2(r, Z)
         valid = fin & (th <= self.theta_max) & ((r > 0) | (Z > 0))
@@ -155,11 +133,7 @@ class KbModel(LensModel):
         J_p[:, 1, 1] += self.fy * s
         cphi = np.where(pos, X / rs, 0.0)
         sphi = np.where(pos, Y / rs, 0.0)
-        J_t = np.zeros((n, 2, 8))
-        J_t[:, 0, 0] = s * X
-        J_t[:, 1, 1] = s * Y
-        J_t[:, 0, 2] = 1.0
-        J_t[:, 1, 3] = 1.0
+        J_t = self._frame_jacobian(n, s * X, s * Y)
         tp = th * th * th
         for j in range(4):
             J_t[:, 0, 4 + j] = self.fx * cphi * tp
@@ -168,16 +142,3 @@ class KbModel(LensModel):
         J_p[~valid] = np.nan
         J_t[~valid] = np.nan
         return q, valid.reshape(shape), J_p.reshape(shape + (2, 3)), J_t.reshape(shape + (2, 8))
-
-    @classmethod
-    def file_keys(cls):
-        return {"center"}, "kb", {"fx", "fy", "k"}
-
-    def to_file_dict(self):
-        return {"center": self.center.tolist(), "kb": {"fx": self.fx, "fy": self.fy, "k": self.k.tolist()}}
-
-    @classmethod
-    def from_file_dict(cls, d, table, image_size, common, source="lens"):
-        center = file_floats(need(d, "center"), "center", 2)
-        return cls(image_size, center, table_float(table, "kb", "fx"), table_float(table, "kb", "fy"),
-                   table_floats(table, "kb", "k", 4), **common)

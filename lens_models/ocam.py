@@ -4,10 +4,9 @@ from __future__ import annotations
 import numpy as np
 
 from .base import file_floats, need, register
-from .errors import LensFileError
 from .ops import NUMPY
 from .poly import horner, horner_d, powers
-from .radial import RadialModel
+from .radial import RadialModel, ocam_poly
 
 
 @register("ocam")
@@ -16,11 +15,7 @@ class OcamModel(RadialModel):
 
     def __init__(self, image_size, center, affine, poly, max_zenith_deg, name="", fit=None, check=True):
         super().__init__(image_size, center, affine, max_zenith_deg, name, fit, check)
-        self.poly = np.array(poly, dtype=np.float64).ravel()
-        if self.poly.size < 2:
-            raise LensFileError("poly needs at least a0 and a1")
-        if not (self.poly[0] < 0):
-            raise LensFileError(f"poly a0 must be negative (boresight along +z, SPEC 2.1), got {self.poly[0]:g}")
+        self.poly = ocam_poly(poly)
         self._finish(check)
 
     @property

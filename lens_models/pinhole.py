@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import LensModel, file_floats, need, register, table_float, table_floats
+from .base import flat_points, register
 from .errors import LensFileError
+from .focal import FocalModel
 from .ops import NUMPY
 
 
@@ -28,55 +29,26 @@ def _distort_jac(dist, x, y, r2, rad):
 
 
 @register("pinhole")
-class PinholeModel(LensModel):
+class PinholeModel(FocalModel):
     param_names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    dist_key = "dist"
 
     def __init__(self, image_size, center, fx, fy, dist, max_zenith_deg, name="", fit=None, check=True):
         super().__init__(image_size, max_zenith_deg, name, fit)
         if self.max_zenith_deg >= 90.0:
             raise LensFileError(f"pinhole sees only Z > 0: max_zenith_deg must be below 90, got {max_zenith_deg:g}")
-        self.center = np.array(center, dtype=np.float64).reshape(2)
-        self.fx, self.fy = float(fx), float(fy)
-        if not (self.fx > 0 and self.fy > 0):
-            raise LensFileError(f"pinhole.fx and pinhole.fy must be positive, got {fx}, {fy}")
-        self.dist = np.array(dist, dtype=np.float64).reshape(5)
-        self.dist_list = [float(x) for x in self.dist]
+        self._set_focal(center, fx, fy, dist)
         k1, k2, _, _, k3 = self.dist
-        rmax = np.tan(np.radians(self.max_zenith_deg))
-        r = np.linspace(0.0, rmax, 4097)
+        r = np.linspace(0.0, np.tan(np.radians(self.max_zenith_deg)), 4097)
         r2 = r * r
         slope = 1.0 + r2 * (3 * k1 + r2 * (5 * k2 + r2 * 7 * k3))
-        bad = np.nonzero(~(slope > 0))[0]
-        self.problem = None
-        if bad.size:
-            k0 = bad[0]
-            rd = r[k0] * (1 + r2[k0] * (k1 + r2[k0] * (k2 + r2[k0] * k3)))
-            self.problem = (f"zenith map not monotonic: radial distortion stops increasing at rho = {self.fx * rd:.1f} px "
-                            f"(Z = {np.degrees(np.arctan(r[k0])):.2f} deg), before max_zenith_deg = {self.max_zenith_deg:g}")
-            if check:
-                raise LensFileError(self.problem)
-            rmax = r[max(k0 - 1, 0)]
-        self.r_max = float(rmax)
-
-    @property
-    def params(self):
-        return np.concatenate([[self.fx, self.fy], self.center, self.dist])
-
-    def with_params(self, params, check=False, max_zenith_deg=None):
-        p = np.asarray(params, dtype=np.float64)
-        zen = self.max_zenith_deg if max_zenith_deg is None else max_zenith_deg
-        return type(self)(self.image_size, p[2:4], p[0], p[1], p[4:9], zen, self.name, None, check)
-
-    def param_groups(self):
-        return {"focal": slice(0, 2), "center": slice(2, 4), "radial": slice(4, 9)}   # k1, k2, p1, p2, k3
+        rd = lambda k0: r[k0] * (1 + r2[k0] * (k1 + r2[k0] * (k2 + r2[k0] * k3)))  # noqa: E731
+        self.r_max = self._monotonic_end(
+            r, slope, lambda k0: (f"radial distortion stops increasing at rho = {self.fx * rd(k0):.1f} px "
+                                  f"(Z = {np.degrees(np.arctan(r[k0])):.2f} deg)"), check)
 
     def monotonic_zenith_deg(self):
         return float(np.degrees(np.arctan(self.r_max)))
-
-    def scaled(self, s):
-        s = float(s)
-        size, center, name = self._scaled_frame(s)
-        return type(self)(size, center, self.fx * s, self.fy * s, self.dist, self.max_zenith_deg, name)
 
     def zenith(self, rho):
         """Zenith (deg) at distorted radius rho (units of fx), radial terms only."""
@@ -118,10 +90,7 @@ class PinholeModel(LensModel):
 
     @np.errstate(invalid="ignore", over="ignore")
     def project(self, p, jac=False):
-        p = np.asarray(p, dtype=np.float64)
-        shape = p.shape[:-1]
-        X, Y, Z = (p[..., i].ravel() for i in range(3))
-        fin = np.isfinite(X) & np.isfinite(Y) & np.isfinite(Z)
+        shape, X, Y, Z, fin = flat_points(p)
         front = fin & (Z > 0)
         Zs = np.where(front, Z, 1.0)
         x, y = X / Zs, Y / Zs    # only where Z > 0: the pinhole model has no other domain
@@ -143,11 +112,7 @@ class PinholeModel(LensModel):
         J_p[:, 1, 0] = self.fy * c * iz
         J_p[:, 1, 1] = self.fy * d * iz
         J_p[:, 1, 2] = -self.fy * (c * x + d * y) * iz
-        J_t = np.zeros((n, 2, 9))
-        J_t[:, 0, 0] = xd
-        J_t[:, 1, 1] = yd
-        J_t[:, 0, 2] = 1.0
-        J_t[:, 1, 3] = 1.0
+        J_t = self._frame_jacobian(n, xd, yd)
         for j, pw in ((4, r2), (5, r2 * r2), (8, r2 * r2 * r2)):
             J_t[:, 0, j] = self.fx * x * pw
             J_t[:, 1, j] = self.fy * y * pw
@@ -158,16 +123,3 @@ class PinholeModel(LensModel):
         J_p[~valid] = np.nan
         J_t[~valid] = np.nan
         return q, valid.reshape(shape), J_p.reshape(shape + (2, 3)), J_t.reshape(shape + (2, 9))
-
-    @classmethod
-    def file_keys(cls):
-        return {"center"}, "pinhole", {"fx", "fy", "dist"}
-
-    def to_file_dict(self):
-        return {"center": self.center.tolist(), "pinhole": {"fx": self.fx, "fy": self.fy, "dist": self.dist.tolist()}}
-
-    @classmethod
-    def from_file_dict(cls, d, table, image_size, common, source="lens"):
-        center = file_floats(need(d, "center"), "center", 2)
-        return cls(image_size, center, table_float(table, "pinhole", "fx"), table_float(table, "pinhole", "fy"),
-                   table_floats(table, "pinhole", "dist", 5), **common)

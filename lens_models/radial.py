@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import LensModel, file_floats, need, newton_increasing
+from .base import LensModel, file_floats, flat_points, need, newton_increasing
 from .errors import LensFileError
 from .ops import NUMPY
 
@@ -27,6 +27,17 @@ _NEAR_SCAN = 257        # bracketing scan for points close to a moving pupil
 _FIXED_POINT = 2        # pupil-origin updates of the first guess (non-central lenses)
 _NEWTON_FAST = 3        # unguarded Newton steps of the fast path (quadratic from ~1e-3 px)
 _CHUNK = 32768          # project solves in chunks that stay in cache (2x faster at 1e6 points)
+
+
+def ocam_poly(poly) -> np.ndarray:
+    """The ocam polynomial f(rho) = a0 + a1 rho + ... (SPEC 2.1) as float64, checked: at least a0
+    and a1, a0 < 0 (boresight along +z). ocam, AME and axial share it."""
+    poly = np.array(poly, dtype=np.float64).ravel()
+    if poly.size < 2:
+        raise LensFileError("poly needs at least a0 and a1")
+    if not (poly[0] < 0):
+        raise LensFileError(f"poly a0 must be negative (boresight along +z, SPEC 2.1), got {poly[0]:g}")
+    return poly
 
 
 class RadialModel(LensModel):
@@ -258,11 +269,8 @@ class RadialModel(LensModel):
         p = np.asarray(p, dtype=np.float64)
         if p.shape[-1:] != (3,):
             raise ValueError(f"project expects (..., 3) points, got shape {p.shape}")
-        shape = p.shape[:-1]
-        X, Y, Z = (p[..., i].ravel() for i in range(3))
-        r = np.hypot(X, Y)
-        fin = np.isfinite(X) & np.isfinite(Y) & np.isfinite(Z)
-        r = np.where(fin, r, 0.0)
+        shape, X, Y, Z, fin = flat_points(p)
+        r = np.where(fin, np.hypot(X, Y), 0.0)
         Zs = np.where(fin, Z, 1.0)
         rho = np.empty_like(r)
         valid = np.empty(r.shape, dtype=bool)
