@@ -192,28 +192,37 @@ def classify(c2: float, std_c2: float, p_value: float, std_edge_mm: float,
     return "central" if 3.0 * std_edge_mm <= th.min_shift_mm else "not_constrained"
 
 
+def shift_verdict_text(v: str, shift: str, figure: str, test: str, limit: dict | None, rel_std: float,
+                       edge_symbol: str, std_edge_mm: float, rejected: str, unconstrained: str, bound: str = "") -> str:
+    """The one-line verdict of class v (VERDICTS) on a pupil shift, for every model with one: shift
+    names it ("pupil shift", "axial pupil shift"), figure is the shift with its std, test the test
+    with its p-value, rel_std the figure's relative std, edge_symbol and std_edge_mm the shift at
+    the edge of the observed field and its std; rejected and unconstrained are the details of those
+    two classes; bound follows the sentence."""
+    if v == "model_limited":
+        return (f"pupil shift not measured: the fit is model-limited ({fit_limit_text(limit, False)}), "
+                f"so the nested test does not apply; misfit dominates: the pupil terms may be absorbing it "
+                f"({figure}, {test}){bound}")
+    if v == "measured":
+        return f"{shift} measured: {figure} ({rejected}){bound}"
+    if v == "poorly_constrained":
+        return (f"{shift} detected but poorly constrained: {figure} ({100 * rel_std:.0f}% relative std; "
+                f"{test}): use boards at more distances{bound}")
+    if v == "central":
+        return (f"no {shift} detected ({test}); the data bound it: |{edge_symbol}| at the edge < "
+                f"{3 * std_edge_mm:.2g} mm (3 sigma), consistent with a central lens{bound}")
+    return f"{shift} not constrained by this data set: use boards at more distances ({unconstrained}){bound}"
+
+
 def verdict_text(p: dict) -> str:
     """The one-line verdict of a record with the figures, test_* keys, thresholds and verdict."""
     c2 = f"c2 = {p['c2']:.4g} +- {p['std_c2']:.2g} mm/px^2"
     edge = f"r_o at the edge = {p['r_o_edge_mm']:.3g} +- {p['std_r_o_edge_mm']:.2g} mm"
     test = f"{p['test_test']} p = {p['test_p_value']:.3g}"
-    th = p["thresholds"]
-    v = p["verdict"]
-    bound = f"; {p['search_bound']}" if p.get("search_bound") else ""
-    if v == "model_limited":
-        return (f"pupil shift not measured: the fit is model-limited ({fit_limit_text(p['fit_limit'], False)}), "
-                f"so the nested test does not apply; misfit dominates: the pupil terms may be absorbing it "
-                f"({c2}, {test}){bound}")
-    if v == "measured":
-        return f"pupil shift measured: {c2} ({edge}; no-pupil model rejected, {test}){bound}"
-    if v == "poorly_constrained":
-        return (f"pupil shift detected but poorly constrained: {c2} ({100 * p['rel_std_c2']:.0f}% relative std; "
-                f"{test}): use boards at more distances{bound}")
-    if v == "central":
-        return (f"no pupil shift detected ({test}); the data bound it: |r_o| at the edge < "
-                f"{3 * p['std_r_o_edge_mm']:.2g} mm (3 sigma), consistent with a central lens{bound}")
-    return (f"pupil shift not constrained by this data set: use boards at more distances ({c2}, {test}; "
-            f"3-sigma edge bound {3 * p['std_r_o_edge_mm']:.2g} mm > {th['min_shift_mm']:g} mm){bound}")
+    bound3 = f"3-sigma edge bound {3 * p['std_r_o_edge_mm']:.2g} mm > {p['thresholds']['min_shift_mm']:g} mm"
+    return shift_verdict_text(p["verdict"], "pupil shift", c2, test, p["fit_limit"], p["rel_std_c2"], "r_o",
+                              p["std_r_o_edge_mm"], f"{edge}; no-pupil model rejected, {test}",
+                              f"{c2}, {test}; {bound3}", f"; {p['search_bound']}" if p.get("search_bound") else "")
 
 
 def verdict_record(figures: dict, test: dict, th: PupilThresholds = PupilThresholds(), limit: dict | None = None,

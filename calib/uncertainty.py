@@ -83,13 +83,6 @@ def pixel_grid(lens, step=None, max_zenith_deg=None):
 
 # --- the lens's Jacobian in the fit's parameters ------------------------------------------------
 
-def _config(lens) -> dict:
-    cfg = getattr(lens, "config", None)
-    if callable(cfg):
-        return dict(cfg())
-    return {"rho_s": lens.rho_s} if hasattr(lens, "rho_s") else {}
-
-
 def param_jacobian(lens, names, P):
     """Projections of camera-frame points P (N, 3) and their Jacobian in the fit's parameters.
 
@@ -99,7 +92,7 @@ def param_jacobian(lens, names, P):
     """
     q, valid, dq_dP, dq_dt = lens.project(P, jac=True)
     own = {n: i for i, n in enumerate(lens.param_names)}
-    cfg = _config(lens)
+    cfg = dict(lens.config())     # the model API (lens_models.base): AME's rho_s
     J = np.zeros(q.shape[:-1] + (2, len(names)))
     for k, name in enumerate(names):
         if name in own:

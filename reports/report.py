@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from calib.pupil import (PupilThresholds, fit_limit, fit_limit_text, pupil_figures, pupil_test, search_bound_text,
-                         verdict_record)
+from calib.pupil import (PUPIL, PupilThresholds, fit_limit, fit_limit_text, pupil_figures, pupil_test,
+                         search_bound_text, verdict_record)
 from common.atomic import atomic_write_text
 from common.jsonfile import write_json
 
@@ -174,10 +174,10 @@ def table1_markdown(t1: pd.DataFrame, labels) -> str:
 def _role_labels(comparisons: dict):
     """The central result and the one with pupil terms (AME) that the summary sets against each other."""
     central = next((k for k, c in comparisons.items() if not c.lens.has_pupil and c.lens.central), None)
-    # the pupil of AME's form (calib.pupil's figures read c2, b2); an axial result (z1..zK) carries its
-    # own verdict in its [fit] table (calib.fit.axial) and has no AME-form figures
-    ame = next((k for k, c in comparisons.items() if c.lens.has_pupil and {"b2", "c2"} <= set(c.lens.param_names)),
-               None)
+    # the pupil group of AME's form (the terms calib.pupil's figures read, PUPIL); an axial result
+    # (pupil z1..zK) carries its own verdict in its [fit] table (calib.fit.axial) and has no such figures
+    ame = next((k for k, c in comparisons.items()
+                if c.lens.has_pupil and set(c.lens.param_names[c.lens.param_groups()["pupil"]]) == set(PUPIL)), None)
     return central, ame
 
 

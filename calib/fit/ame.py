@@ -19,7 +19,7 @@ from ..pupil import fit_limit, nested_test, pupil_summary, search_bound_text, ve
 from ..result import finalize
 from . import ocam
 from .ame_search import AmeSearch
-from .stages import WORK_ZENITH, Fit, board_terms, carry, declared, say
+from .stages import WORK_ZENITH, Fit, board_terms, carry, central_start, declared, say
 
 DEFAULT_ORDER = 4
 RHO_S = "rho_s"          # the configuration value the outer search chooses (AmeModel.config())
@@ -39,10 +39,7 @@ def _template(central_model, rho_s=1.0):
 
 def fit(obs, image_size, order, opts) -> Fit:
     board = board_terms(opts)
-    central = ocam.fit(obs, image_size, order, opts)
-    if not central.res.converged:
-        say(opts, f"central fit did not converge ({central.res.message}); continuing from it")
-    mc = central.problem.make(central.res.x[:central.problem.P])
+    central, mc = central_start(ocam.fit, obs, image_size, order, opts)
     x_ideal, y_ideal = mc.to_ideal(obs.uv[:, 0], obs.uv[:, 1])
     rho = np.hypot(x_ideal, y_ideal)
     template = _template(mc)

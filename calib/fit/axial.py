@@ -16,10 +16,10 @@ import numpy as np
 
 from lens_models import AxialModel
 
-from ..pupil import PupilThresholds, classify, fit_limit, fit_limit_text, nested_test
+from ..pupil import PupilThresholds, classify, fit_limit, nested_test, shift_verdict_text
 from ..problem import BundleProblem
 from . import ocam
-from .stages import WORK_ZENITH, Fit, board_terms, carry, declared, run_stage, say
+from .stages import WORK_ZENITH, Fit, board_terms, carry, central_start, declared, run_stage
 
 DEFAULT_ORDER = 4
 PUPIL_TERMS = 3          # z_o = z1 rho^2 + z2 rho^4 + z3 rho^6
@@ -32,10 +32,7 @@ def _template(central_model, n_pupil):
 
 def fit(obs, image_size, order, opts) -> Fit:
     board = board_terms(opts)
-    central = ocam.fit(obs, image_size, order, opts)
-    if not central.res.converged:
-        say(opts, f"central fit did not converge ({central.res.message}); continuing from it")
-    mc = central.problem.make(central.res.x[:central.problem.P])
+    central, mc = central_start(ocam.fit, obs, image_size, order, opts)
     n_pupil = PUPIL_TERMS if opts.pupil else 0
     template = _template(mc, max(n_pupil, 1))
     names = template.param_names + board
@@ -71,18 +68,8 @@ def pupil_figures(names, intr, cov, rho_edge) -> dict:
 def verdict_text(v: str, fig: dict, test: dict, limit) -> str:
     edge = f"z_o at the edge = {fig['z_o_edge_mm']:.3g} +- {fig['std_z_o_edge_mm']:.2g} mm"
     t = f"nested F-test p = {test['p_value']:.3g}"
-    if v == "model_limited":
-        return (f"pupil shift not measured: the fit is model-limited ({fit_limit_text(limit, False)}), so the nested "
-                f"test does not apply; misfit dominates: the pupil terms may be absorbing it ({edge}, {t})")
-    if v == "measured":
-        return f"axial pupil shift measured: {edge} (central model rejected, {t})"
-    if v == "poorly_constrained":
-        return (f"axial pupil shift detected but poorly constrained: {edge} "
-                f"({100 * fig['rel_std_z_o_edge']:.0f}% relative std; {t}): use boards at more distances")
-    if v == "central":
-        return (f"no axial pupil shift detected ({t}); the data bound it: |z_o| at the edge < "
-                f"{3 * fig['std_z_o_edge_mm']:.2g} mm (3 sigma), consistent with a central lens")
-    return (f"axial pupil shift not constrained by this data set: use boards at more distances ({edge}, {t})")
+    return shift_verdict_text(v, "axial pupil shift", edge, t, limit, fig["rel_std_z_o_edge"], "z_o",
+                              fig["std_z_o_edge_mm"], f"central model rejected, {t}", f"{edge}, {t}")
 
 
 def finish(result, fit, obs, table, opts):

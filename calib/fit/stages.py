@@ -146,6 +146,15 @@ def central_init(obs: Observations, image_size, order, opts):
     return init
 
 
+def central_start(central_fit, obs, image_size, order, opts):
+    """The central fit (central_fit: calib.fit.ocam.fit) a non-central pipeline starts from, and
+    its model; a fit that did not converge is said and used."""
+    central = central_fit(obs, image_size, order, opts)
+    if not central.res.converged:
+        say(opts, f"central fit did not converge ({central.res.message}); continuing from it")
+    return central, central.problem.make(central.res.x[:central.problem.P])
+
+
 def carry(x, names_from, names_to):
     """x's intrinsics moved to another parameter list by name (absent ones 0), poses appended."""
     k = len(names_from)
