@@ -13,8 +13,9 @@ import pytest
 import calib
 import lens_models as lm
 from calib.synthetic import corners_for, generate_poses
-from lens_models.examples import example_lens, pixels_in_view, points_in_view
+from lens_models.examples import example_lens, pixels_in_view
 from lens_models.ops import DrJitOps
+from tests.test_lens_models import assert_same_as_ocam
 
 NOISE = 0.2
 SIZE = (800, 800)
@@ -43,14 +44,7 @@ def _set(truth, poses, seed):
 
 
 def test_pupil_zeroed_is_ocam_exactly(rng):
-    a = example_lens("axial").with_pupil_zeroed()
-    o = lm.OcamModel(a.image_size, a.center, a.affine, a.poly, a.max_zenith_deg)
-    p = points_in_view(o, 3000, rng)
-    np.testing.assert_array_equal(a.project(p)[0], o.project(p)[0])
-    q = pixels_in_view(o, 3000, rng)
-    ra, ro = a.unproject(q), o.unproject(q)
-    np.testing.assert_array_equal(ra.direction, ro.direction)
-    np.testing.assert_array_equal(ra.origin, ro.origin)
+    assert_same_as_ocam(example_lens("axial").with_pupil_zeroed(), rng)
 
 
 def test_rays_cross_the_axis_on_the_pupil_polynomial(rng):

@@ -196,12 +196,18 @@ def _central_difference(f, x, h):
     return np.stack(J, axis=-1)
 
 
+def _example_with_jacobians(name, n, rng):
+    """The example lens, n interior points and its project(jac=True) there (every point valid)."""
+    m = example_lens(name)
+    p = _interior_points(m, n, rng)
+    q, ok, J_p, J_t = m.project(p, jac=True)
+    assert ok.all()
+    return m, p, J_p, J_t
+
+
 @pytest.mark.parametrize("name", CALIB)
 def test_point_jacobian_matches_central_differences(name, rng):
-    m = example_lens(name)
-    p = _interior_points(m, 200, rng)
-    q, ok, J_p, _ = m.project(p, jac=True)
-    assert ok.all()
+    m, p, J_p, _ = _example_with_jacobians(name, 200, rng)
     for k in range(len(p)):
         h = np.full(3, 1e-4 * np.linalg.norm(p[k]))
         num = _central_difference(lambda x: m.project(x)[0], p[k], h)
@@ -211,10 +217,7 @@ def test_point_jacobian_matches_central_differences(name, rng):
 
 @pytest.mark.parametrize("name", CALIB)
 def test_parameter_jacobian_matches_central_differences(name, rng):
-    m = example_lens(name)
-    p = _interior_points(m, 300, rng)
-    q, ok, _, J_t = m.project(p, jac=True)
-    assert ok.all()
+    m, p, _, J_t = _example_with_jacobians(name, 300, rng)
     theta = m.params
     scale = np.abs(J_t).max(axis=(0, 1))
     assert np.all(scale > 0), "a parameter with no effect on any pixel"
@@ -229,13 +232,18 @@ def test_parameter_jacobian_matches_central_differences(name, rng):
 def test_ame_without_shift_and_hh_equals_ocam(rng):
     a = example_lens("ame")
     a0 = lm.AmeModel(a.image_size, a.center, a.affine, a.poly, a.rho_s, (0, 0), 0.0, 0.0, 0.0, a.max_zenith_deg)
-    o = lm.OcamModel(a.image_size, a.center, a.affine, a.poly, a.max_zenith_deg)
+    assert_same_as_ocam(a0, rng)
+
+
+def assert_same_as_ocam(m, rng):
+    """m projects and unprojects exactly (bit for bit) as the ocam model of its affine and polynomial."""
+    o = lm.OcamModel(m.image_size, m.center, m.affine, m.poly, m.max_zenith_deg)
     p = points_in_view(o, 3000, rng)
-    np.testing.assert_array_equal(a0.project(p)[0], o.project(p)[0])
+    np.testing.assert_array_equal(m.project(p)[0], o.project(p)[0])
     q = pixels_in_view(o, 3000, rng)
-    ra, ro = a0.unproject(q), o.unproject(q)
-    np.testing.assert_array_equal(ra.direction, ro.direction)
-    np.testing.assert_array_equal(ra.origin, ro.origin)
+    rm, ro = m.unproject(q), o.unproject(q)
+    np.testing.assert_array_equal(rm.direction, ro.direction)
+    np.testing.assert_array_equal(rm.origin, ro.origin)
 
 
 def _one_sided(fun, x0, h, side):
