@@ -61,10 +61,16 @@ def test_noise_is_reproducible_and_has_the_asked_sigma():
 
 
 def test_held_out_split_is_by_pose():
-    c = pd.DataFrame({"pose": np.repeat(np.arange(10), 3)})
+    from calib.checks import MIN_CORNERS_PER_VIEW
+
+    n = MIN_CORNERS_PER_VIEW + 2
+    sizes = {p: (2 if p == 9 else n) for p in range(10)}       # pose 9: a board mostly not found
+    c = pd.DataFrame([(p, k) for p, m in sizes.items() for k in range(m)], columns=["pose", "corner"])
     train, held = split_held_out(c, 5)
-    assert sorted(held["pose"].unique()) == [4, 9]
-    assert set(train["pose"]).isdisjoint(held["pose"]) and len(train) + len(held) == len(c)
+    # every 5th pose (4, 9) held out; 9 has too few corners for a pose fit, so it is in neither set
+    assert sorted(held["pose"].unique()) == [4]
+    assert sorted(train["pose"].unique()) == [0, 1, 2, 3, 5, 6, 7, 8]
+    assert len(train) + len(held) == len(c) - sizes[9]
 
 
 class _Fit:
