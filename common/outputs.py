@@ -95,6 +95,13 @@ def _dataset_owns(path: Path) -> Path | None:
     return None
 
 
+def _check_nearest_parent(out: Path) -> None:
+    """The nearest existing parent of `out` must be a folder (a file there makes mkdir fail)."""
+    parent = next((p for p in out.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise OutputError(f"{out}: {parent} is a file, not a folder")
+
+
 def check_output_files(outputs, inputs=()) -> None:
     """Refuse file outputs that are an input, a folder, or one of a data set's own files."""
     ins = _existing_inputs(inputs)
@@ -111,11 +118,7 @@ def check_output_files(outputs, inputs=()) -> None:
         root = _dataset_owns(out)
         if root is not None:
             raise OutputError(f"{out}: is a file of the data set {root}; write outputs outside the data set")
-        for parent in out.parents:
-            if parent.exists():
-                if not parent.is_dir():
-                    raise OutputError(f"{out}: {parent} is a file, not a folder")
-                break
+        _check_nearest_parent(out)
 
 
 def check_output_dir(out, inputs=(), *, dataset_ok: bool = False) -> None:
@@ -127,11 +130,7 @@ def check_output_dir(out, inputs=(), *, dataset_ok: bool = False) -> None:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out}: is a file; a folder is needed here")
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise OutputError(f"{out}: {parent} is a file, not a folder")
-            break
+    _check_nearest_parent(out)
     for inp in _existing_inputs(inputs):
         if inp.is_dir() and _same(out, inp) and not dataset_ok:
             raise OutputError(f"{out}: this output folder is also an input; choose another one")
