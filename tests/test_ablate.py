@@ -422,7 +422,7 @@ def test_sweep_of_an_eight_pose_scene_finishes_every_cell(tmp_path):
     assert rc == 0 and len(df) == 3 and not errors, errors
     for c in expand(sw):
         s = json.loads((tmp_path / "out" / "cells" / c.id / "summary.json").read_text())
-        assert s["held_out_split"] == {"every": 5, "views": 1, "corners": 54}
+        assert s["held_out_split"] == {"every": 5, "views": 1, "corners": 54, "outside_field": 0}
         # AME is the truth's family: one view, its 6 pose parameters fitted to 108 coordinates with
         # 0.1 px noise, gives an RMS per coordinate of 0.1 sqrt(1 - 6/108) = 0.097 px, whose relative
         # standard deviation is 1 / sqrt(2 * 102) = 7%: within 4 of them
