@@ -34,6 +34,8 @@ import math
 import numpy as np
 import pandas as pd
 
+import lens_models as lm
+
 from common.rotations import kabsch, rodrigues_to_matrix, skew
 
 from . import CalibError
@@ -75,7 +77,7 @@ def pixel_grid(lens, step=None, max_zenith_deg=None):
     u, v = np.meshgrid(np.arange(step / 2 - 0.5, w - 0.5, step), np.arange(step / 2 - 0.5, h - 0.5, step))
     q = np.stack([u.ravel(), v.ravel()], axis=-1)
     rays = lens.unproject(q)
-    zen = np.degrees(np.arctan2(np.hypot(rays.direction[:, 0], rays.direction[:, 1]), rays.direction[:, 2]))
+    zen = lm.point_zenith_deg(rays.direction)
     zmax = lens.max_zenith_deg if max_zenith_deg is None else float(max_zenith_deg)
     keep = rays.valid & np.isfinite(zen) & (zen <= zmax)
     return q[keep], zen[keep]

@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from calib.crossval import distance_label  # noqa: E402
+from calib.pupil import NOISE_FACTOR  # noqa: E402
 from calib.uncertainty import FAR_MM, projection_uncertainty  # noqa: E402
 from common.atomic import atomic_path, atomic_write_text  # noqa: E402
 from common.errors import HhcalError  # noqa: E402
@@ -37,7 +38,7 @@ from common.tables import write_table  # noqa: E402
 
 DPI = 110
 UNCERTAINTY_DISTANCES_MM = (1000.0, math.inf)
-ADEQUACY_FACTOR = 2.0
+ADEQUACY_FACTOR = NOISE_FACTOR          # the one model-adequacy rule (calib.pupil.fit_limit)
 
 
 def _save(fig, path) -> Path:
