@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from calib.crossval import distance_label  # noqa: E402
-from calib.pupil import NOISE_FACTOR  # noqa: E402
+from calib.pupil import fit_limit  # noqa: E402
 from calib.uncertainty import FAR_MM, projection_uncertainty  # noqa: E402
 from common.atomic import atomic_path, atomic_write_text  # noqa: E402
 from common.errors import HhcalError  # noqa: E402
@@ -38,7 +38,6 @@ from common.tables import write_table  # noqa: E402
 
 DPI = 110
 UNCERTAINTY_DISTANCES_MM = (1000.0, math.inf)
-ADEQUACY_FACTOR = NOISE_FACTOR          # the one model-adequacy rule (calib.pupil.fit_limit)
 
 
 def _save(fig, path) -> Path:
@@ -182,18 +181,20 @@ def per_view(residuals) -> pd.DataFrame:
                          "zenith_max_deg": g["zenith_deg"].max().to_numpy()})
 
 
-def adequacy(result, corners) -> dict:
-    """Residual RMS per coordinate against ADEQUACY_FACTOR x the detector's median sigma_px."""
-    rms = float(result.fit["rms_coord"])
-    if "sigma_px" not in corners.columns or not np.isfinite(corners["sigma_px"]).any():
-        return {"rms_coord_px": rms, "detector_sigma_px": None, "adequate": None,
+def adequacy(result, corners=None) -> dict:
+    """calib.pupil.fit_limit on the fit's own residual rows (the corners it used, with the sigma_px the
+    detector reported for them): one rule and one call for the verdict everywhere. corners: unused,
+    kept for the callers' signature."""
+    lim = fit_limit(result.residuals)
+    if lim is None:
+        return {"rms_coord_px": float(result.fit["rms_coord"]), "detector_sigma_px": None, "adequate": None,
                 "verdict": "no detector sigma_px in the corners table: adequacy not judged"}
-    sig = float(np.nanmedian(corners["sigma_px"]))
-    ok = rms <= ADEQUACY_FACTOR * sig
-    verdict = (f"residual {rms:.3g} px per coordinate {'within' if ok else 'above'} {ADEQUACY_FACTOR:g} x the detector's "
-               f"median sigma {sig:.3g} px ({rms / sig:.1f}x): "
+    ok = not lim["model_limited"]
+    rms, sig = lim["rms_coord_px"], lim["detector_sigma_px"]
+    verdict = (f"residual {rms:.3g} px per coordinate {'within' if ok else 'above'} {lim['factor']:g} x the detector's "
+               f"median sigma {sig:.3g} px ({lim['ratio']:.1f}x): "
                + ("the model fits to the detector's noise" if ok else "the model (or the target) leaves a misfit"))
-    return {"rms_coord_px": rms, "detector_sigma_px": sig, "ratio": rms / sig, "adequate": bool(ok), "verdict": verdict}
+    return {"rms_coord_px": rms, "detector_sigma_px": sig, "ratio": lim["ratio"], "adequate": bool(ok), "verdict": verdict}
 
 
 def _residual_figures(result, out) -> list[Path]:
