@@ -4,8 +4,8 @@
 
 What it holds, each as a CSV beside its figure:
 - residuals against zenith (binned RMS per coordinate) and over the sensor, per-view residuals;
-- the model-adequacy verdict: the residual RMS per coordinate against twice the detector's
-  median sigma_px (the corners table's own per-corner sigma, when the detector wrote one): a
+- the model-adequacy verdict (calib.pupil.fit_limit): the residual RMS per coordinate against
+  twice the median sigma_px the detector reported for the corners the fit used (when it wrote one): a
   model that fits leaves residuals of the detector's size, a misfit leaves more;
 - the cross-validation (calib.crossval): measured difference of fold fits against the
   difference their covariances predict, per zenith bin;
