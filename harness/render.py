@@ -27,7 +27,8 @@ moves, the board stays: poses do not recompile the kernel. Same lens + scene (+ 
 is a cache hit (the manifest's cache key), unless force=True.
 
 Image effects from [render], applied after the render in this order, each deterministic from
-the seed: Gaussian blur (blur_px), shot noise (shot_noise, std sqrt(I) * shot_noise), read
+the seed: Gaussian blur (blur_px), a measured blur (psf: a kernel file, normalised, convolved
+with each channel; scenes.psf), shot noise (shot_noise, std sqrt(I) * shot_noise), read
 noise (noise), clipping to [0, 1] when any noise is on, quantisation to bit_depth.
 """
 from __future__ import annotations
@@ -107,12 +108,19 @@ def pose_seed(seed: int, pose: int, stream: int = 0) -> int:
 
 
 def apply_effects(img: np.ndarray, render: dict, seed: int, pose: int) -> np.ndarray:
-    """Blur, shot noise, read noise, quantisation (see the module docstring); all off by default."""
+    """Blur, measured PSF, shot noise, read noise, quantisation (see the module docstring); all off by
+    default. img is (H, W) or (H, W, C): blurs act on each channel alike, never across channels."""
     out = img.astype(np.float64)
     if render["blur_px"] > 0:
         from scipy.ndimage import gaussian_filter
 
-        out = gaussian_filter(out, render["blur_px"], mode="nearest")
+        sigma = (render["blur_px"],) * 2 + (0.0,) * (out.ndim - 2)
+        out = gaussian_filter(out, sigma, mode="nearest")
+    if render.get("psf"):
+        from scenes import psf
+
+        kernel, _, _ = psf.read(render["psf"], render.get("psf_sha256"))
+        out = psf.convolve(out, kernel)
     noisy = render["shot_noise"] > 0 or render["noise"] > 0
     if noisy:
         rng = np.random.default_rng(pose_seed(seed, pose, 1))

@@ -37,6 +37,9 @@ A scene file is TOML with strict keys (a typo is an error, never a silent defaul
     image_scale = 1.0              # render the lens scaled (SPEC 3) for quick runs
     background = 0.5               # radiance seen where a ray misses the board
     blur_px = 0.0                  # Gaussian blur sigma (px); 0 = off
+    psf = "psf/measured.npy"       # optional measured blur: a kernel file (.npy or .csv), normalised and
+                                   # convolved with every channel after blur_px (scenes.psf; the canonical
+                                   # scene holds its absolute path and psf_sha256, checked on load)
     noise = 0.0                    # read noise, standard deviation in full-scale units; 0 = off
     shot_noise = 0.0               # shot noise std at full-scale white (scales as sqrt(signal)); 0 = off
     bit_depth = "float"            # 8, 16 or "float" (no quantisation)
@@ -74,7 +77,7 @@ _SCHEMA = {
               "lines": (None, "int"), "distance_ranges_mm": (None, "ranges")},
     "render": {"spp": (16, "int"), "sampler": ("stratified", "str"), "variant": ("auto", "str"),
                "image_scale": (1.0, "pos"), "background": (0.5, "unit"), "blur_px": (0.0, "nonneg"),
-               "noise": (0.0, "nonneg"), "shot_noise": (0.0, "nonneg"), "bit_depth": ("float", "depth")},
+               "psf": (None, "str"), "psf_sha256": (None, "str"), "noise": (0.0, "nonneg"), "shot_noise": (0.0, "nonneg"), "bit_depth": ("float", "depth")},
 }
 _UNIFORM_DEFAULTS = {"count": 60, "distance_mm": [900.0, 2500.0]}
 SAMPLERS = ("stratified", "independent", "grid")
@@ -224,6 +227,16 @@ def _check_consistency(d: dict) -> None:
                          "sample (about 100x slower); use llvm_ad_rgb or a cuda_ad_* variant")
     if r["variant"] != "auto" and not r["variant"].startswith(("llvm_", "cuda_")):
         raise SceneError(f"render.variant must be \"auto\" or an llvm_* / cuda_* Mitsuba variant, got {r['variant']!r}")
+    if "psf_sha256" in r and "psf" not in r:
+        raise SceneError("render.psf_sha256 is given without render.psf")
+    if "psf" in r:                  # the kernel read and checked now: a bad file is one line at load
+        from . import psf
+
+        try:
+            _, path, digest = psf.read(r["psf"], r.get("psf_sha256"))
+        except psf.PsfError as exc:
+            raise SceneError(str(exc)) from None
+        r["psf"], r["psf_sha256"] = str(path), digest
 
 
 class Scene:
