@@ -32,10 +32,10 @@ from harness import detect as D
 from benchmarks.bench_detect import accuracy_scene
 from harness.detect.report import matched, zenith_report
 
-REAL_SETS = {  # prefix: (inner corners counted from the images, images, required detections)
-    "Fisheye1_": ((8, 6), 15, 12),
-    "Fisheye2_": ((8, 6), 16, 12),
-    "Fisheye190deg": ((7, 6), 8, 6),
+REAL_SETS = {  # prefix: (inner corners counted from the images, images, required detections: every
+    "Fisheye1_": ((8, 6), 15, 15),      # image shows its whole board, and issue 16 asks for all of them)
+    "Fisheye2_": ((8, 6), 16, 16),
+    "Fisheye190deg": ((7, 6), 8, 8),
 }
 
 def _real_paths(shared, prefix):
