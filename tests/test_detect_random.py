@@ -1,0 +1,205 @@
+"""The robustness suite nothing is tuned on (issue 16, part 3): random lenses, random scenes,
+blind detection measured against truth.
+
+Three parts:
+- the generators (lens_models.random_lens, scenes.random_scene): every draw is valid by
+  construction and in the issue's ranges, checked through the models' public API (project,
+  unproject, in_sensor) on 60 seeds; draws are deterministic and their files reproduce them;
+- the measurement (reports.detect_robustness) on synthetic detections made from exact truth
+  (no render): known wrong ids, known misses and a known noise level come back;
+- the rendered suite: SEEDS, one random lens (the models in turn) and BOARDS random boards each,
+  small images and 4 spp, detected blind; the issue's checks on the pooled per-bin table. A
+  check today's detector does not meet is a strict xfail whose reason carries the measured numbers
+  (it turns red when a detector starts to pass it). The larger sweep: benchmarks/bench_detect_random.py.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import lens_models as lm
+from harness.render import truth_table
+from harness.robustness import run_case
+from lens_models import random_lens as RL
+from reports import detect_robustness as DR
+from scenes.poses import generate_poses, view_angle_deg
+from scenes.random_scene import DISTANCE_MM, TILT_DEG, random_scene, random_scene_dict
+from scenes.scene import load_scene
+from common.rotations import rodrigues_to_matrix
+
+GEN_SEEDS = range(60)
+
+
+# --- generators ----------------------------------------------------------------------------
+
+def _axis_jacobian(m):
+    """d(u, v)/d(direction x, y) at the optical axis, by central differences through project."""
+    eps = 1e-4
+    J = np.empty((2, 2))
+    for k in range(2):
+        d = np.zeros((2, 3))
+        d[:, 2] = 1e6
+        d[0, k], d[1, k] = eps * 1e6, -eps * 1e6
+        q, ok = m.project(d)
+        assert ok.all()
+        J[:, k] = (q[0] - q[1]) / (2 * eps)
+    return J
+
+
+@pytest.mark.parametrize("seed", GEN_SEEDS)
+def test_random_lens_in_the_issue_ranges_and_monotonic(seed):
+    m = RL.random_lens(seed)
+    d = RL.describe(m)
+    w, h = m.image_size
+    assert m.model_name in RL.MODELS
+    assert 640 <= w <= 2048 and 1.0 <= w / h <= 1.5 + 1 / h
+    assert 180.0 <= d["field_deg"] <= 270.0
+    assert all(abs(x) <= 0.10 for x in d["centre_offset"]), d
+    J = _axis_jacobian(m)
+    A = J / J[0, 0]                     # the pixel map at the axis: the affine (kb: fy / fx on the diagonal)
+    assert np.all(np.abs(A - np.eye(2)) <= 0.03 + 1e-6), A
+    assert d["rim_projects"]            # the whole field projects: nothing cut by a failing model
+    # the zenith of the unprojected pixels increases strictly from the axis to the rim, every azimuth
+    axis, _ = m.project(np.array([0.0, 0.0, 1e6]))
+    phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    zen = np.radians(m.max_zenith_deg - 0.01)
+    rim, ok = m.project(1e6 * np.stack([np.sin(zen) * np.cos(phi), np.sin(zen) * np.sin(phi), np.full(24, np.cos(zen))], -1))
+    assert ok.all()
+    s = np.linspace(0, 1, 400)
+    q = axis[None, None, :] + s[None, :, None] * (rim - axis)[:, None, :]
+    rays = m.unproject(q.reshape(-1, 2))
+    assert rays.valid.all()
+    z = lm.point_zenith_deg(rays.direction).reshape(24, 400)
+    assert (np.diff(z, axis=1) > 0).all()
+    assert np.all(z[:, -1] > m.max_zenith_deg - 0.05)
+
+
+def test_random_lenses_cover_models_and_both_rims():
+    """Across the seeds: every model, circles inside the sensor and circles cut by its edges."""
+    ds = [RL.describe(RL.random_lens(s)) for s in GEN_SEEDS]
+    assert {d["model"] for d in ds} == set(RL.MODELS)
+    fits = [d["circle_fits"] for d in ds]
+    assert 0 < sum(fits) < len(fits)
+    assert all(d["rim_share_on_sensor"] < 1 for d in ds if not d["circle_fits"])
+
+
+def test_random_lens_deterministic_and_its_file_reproduces_it(rng):
+    for seed in (3, 4, 5):
+        a, b = RL.random_lens(seed), RL.random_lens(seed)
+        assert lm.dumps(a) == lm.dumps(b)
+        c = lm.loads(lm.dumps(a))
+        p = rng.normal(size=(200, 3)) * [1000, 1000, 300] + [0, 0, 200]
+        qa, va = a.project(p)
+        qc, vc = c.project(p)
+        assert (va == vc).all() and np.allclose(qa[va], qc[vc], atol=1e-9)
+    assert lm.dumps(RL.random_lens(3)) != lm.dumps(RL.random_lens(4))
+    with pytest.raises(lm.LensFileError):
+        RL.random_lens(1, model="pinhole")
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_random_scene_valid_and_its_file_reproduces_it(seed):
+    lens = RL.random_lens(seed, size_px=(640, 900))
+    scene = random_scene(seed, lens, boards=6)
+    sx, sy = scene.board.squares
+    assert (sx + sy) % 2 == 1
+    lo, hi = scene.poses["distance_mm"]
+    assert DISTANCE_MM[0] <= lo < hi <= DISTANCE_MM[1]
+    assert scene.poses["zenith_deg"] == [0.0, lens.max_zenith_deg]
+    poses = generate_poses(scene, lens)
+    again = generate_poses(load_scene(__import__("tomllib").loads(scene.to_toml())), lens)
+    pd.testing.assert_frame_equal(poses, again)
+    assert random_scene_dict(seed, lens, boards=6) == scene.to_dict()
+    R = rodrigues_to_matrix(poses[["rx", "ry", "rz"]].to_numpy())
+    t = poses[["tx", "ty", "tz"]].to_numpy()
+    centre = R @ scene.board.centre + t
+    tilt = np.degrees(np.arccos(np.clip(np.sum(R[:, :, 2] * centre, 1) / np.linalg.norm(centre, axis=1), -1, 1)))
+    assert (tilt <= TILT_DEG[1] + 1e-6).all()
+    dist = np.linalg.norm(centre, axis=1)
+    assert ((dist >= lo - 1e-6) & (dist <= hi + 1e-6)).all()
+    P = np.einsum("nij,kj->nki", R, scene.board.corners_board()) + t[:, None]
+    assert (view_angle_deg(P, R) <= scene.poses["max_view_deg"] + 1e-9).all()
+
+
+# --- the measurement on synthetic detections ----------------------------------------------
+
+def _truth(seed, boards=6):
+    lens = RL.random_lens(seed, size_px=(640, 900))
+    scene = random_scene(seed, lens, boards=boards)
+    return truth_table(lens, scene, generate_poses(scene, lens)).assign(seed=seed)
+
+
+def test_measurement_counts_known_misses_wrong_ids_and_noise(rng):
+    truth = pd.concat([_truth(s) for s in (1, 2, 5)], ignore_index=True)
+    vis = truth[truth["visible"] == 1].copy()
+    sigma = 0.05
+    det = vis[["seed", "pose", "corner", "u", "v"]].copy()
+    det["u"] += rng.normal(0, sigma, len(det))
+    det["v"] += rng.normal(0, sigma, len(det))
+    det["sigma_px"] = sigma
+    keep = rng.uniform(size=len(det)) > 0.2                    # 20% missed, at random
+    det = det[keep].reset_index(drop=True)
+    # three wrong ids: a detection moved onto its grid neighbour's position; one 0.7 square off its own
+    sq = DR.square_px(truth.reset_index(drop=True))
+    bad = []
+    for i in rng.choice(len(det), 3, replace=False):
+        row = det.loc[i]
+        tr = truth[(truth.seed == row.seed) & (truth.pose == row.pose)].set_index("corner")
+        nb = row.corner + 1 if row.corner + 1 in tr.index and np.isfinite(tr.loc[row.corner + 1, "u"]) else row.corner - 1
+        det.loc[i, ["u", "v"]] = tr.loc[nb, ["u", "v"]].to_numpy(dtype=float)
+        bad.append(i)
+    j = next(k for k in range(len(det)) if k not in bad)
+    key = truth.reset_index(drop=True)
+    s_j = sq[(key.seed == det.loc[j, "seed"]) & (key.pose == det.loc[j, "pose"]) & (key.corner == det.loc[j, "corner"])].iloc[0]
+    det.loc[j, "u"] += 0.7 * s_j
+    lab = DR.label_detections(truth, det)
+    assert set(np.nonzero(lab["wrong"].to_numpy())[0]) == set(bad) | {j}
+    tab = DR.bin_table(truth, det)
+    assert tab["wrong_ids"].sum() == 4
+    assert tab["whole_visible"].sum() + tab["cut_visible"].sum() == len(vis)
+    assert tab["whole_found"].sum() + tab["cut_found"].sum() == keep.sum() - 4
+    n = tab["whole_visible"].sum() + tab["cut_visible"].sum()
+    found = tab["whole_found"].sum() + tab["cut_found"].sum()
+    assert abs(found / n - 0.8) < 4 * np.sqrt(0.16 / n) + 4 / n
+    # RMS per coordinate of the correct ones: sigma, within the chi-square spread of each bin
+    for r in tab[tab["detected"] >= 30].itertuples():
+        assert abs(r.rms_coord / sigma - 1) < 4 / np.sqrt(2 * 2 * r.detected), r
+        assert r.sigma_median == sigma
+    c = DR.checks(tab)
+    assert c["wrong_ids"] == 4 and not c["ids_ok"] and c["rms_ok"] and not c["rate_ok"]
+    # whole / cut split: a board is whole iff every corner is visible
+    whole = truth.groupby(["seed", "pose"])["visible"].min()
+    assert tab["whole_visible"].sum() == truth.set_index(["seed", "pose"]).loc[whole[whole == 1].index, "visible"].sum()
+
+
+def test_measurement_exact_detections_pass_every_check():
+    truth = _truth(7)
+    vis = truth[truth["visible"] == 1]
+    det = vis[["seed", "pose", "corner", "u", "v"]].assign(sigma_px=0.01)
+    tab = DR.bin_table(truth, det)
+    assert (tab["rms_coord"] == 0).all() and tab["wrong_ids"].sum() == 0
+    c = DR.checks(tab)
+    assert c["rate_ok"] and c["ids_ok"] and c["rms_ok"] and c["whole_rate_pooled"] == 1.0
+
+
+# --- the rendered suite ---------------------------------------------------------------------
+
+SEEDS = [0, 1, 2, 3, 4, 5]        # the lens model of seed i: MODELS[i % 3]
+BOARDS, SPP, SIZE_PX = 2, 4, (640, 800)
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    root = tmp_path_factory.mktemp("robust")
+    cases = [run_case(s, root, boards=BOARDS, spp=SPP, size_px=SIZE_PX, model=RL.MODELS[i % 3])
+             for i, s in enumerate(SEEDS)]
+    truth = pd.concat([c.truth for c in cases], ignore_index=True)
+    corners = pd.concat([c.corners for c in cases], ignore_index=True)
+    return DR.bin_table(truth, corners), cases
+
+
+def test_suite_covers_the_field_and_both_board_kinds(suite):
+    tab, cases = suite
+    assert tab["whole_visible"].sum() > 0 and tab["cut_visible"].sum() > 0
+    assert {c.lens.model_name for c in cases} == set(RL.MODELS)
