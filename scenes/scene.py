@@ -12,6 +12,17 @@ A scene file is TOML with strict keys (a typo is an error, never a silent defaul
     white = 0.9                    # radiance of the white squares and the one-square white border
     black = 0.1                    # radiance of the black squares
 
+    # A ChArUco board (issue 16): the same chessboard, frame and corner ids, with an ArUco marker
+    # in every white square (OpenCV's cv2.aruco.CharucoBoard layout, scenes.board.CharucoBoard),
+    # so every corner carries its own id and a board cut by the image circle's rim is still
+    # labelled. Any squares >= [2, 2] (the markers fix the orientation: no parity rule). The
+    # keys below belong to kind "charuco" only; without `kind` the board is the chessboard and
+    # the canonical file is exactly that of a scene without these keys.
+    # kind = "charuco"             # "chessboard" (default) or "charuco"
+    # dictionary = "DICT_5X5_1000" # a cv2.aruco predefined dictionary, enough markers for the white squares
+    # marker_ratio = 0.75          # marker side / square side, in (0, 1); the marker's cells must be whole
+                                   # texels at <= 400 texels per square (0.5, 0.6, 0.7, 0.75, 0.8 are)
+
     [poses]
     mode = "uniform"               # "uniform" (default) or "near_far"
     count = 60                     # uniform: number of boards
@@ -60,7 +71,7 @@ from common.errors import HhcalError
 from common import tomlw
 from common.errors import read_text
 
-from .board import Board
+from .board import Board, CharucoBoard
 
 class SceneError(HhcalError):
     """A scene file that cannot be used, with a one-line reason."""
@@ -69,8 +80,9 @@ class SceneError(HhcalError):
 # key -> (default, kind); kind is a checker name, see _check
 _SCHEMA = {
     "": {"seed": (1, "seed"), "name": ("", "str"), "lens": (None, "str")},
-    "board": {"squares": ([10, 7], "int2"), "square_mm": (100.0, "pos"), "white": (0.9, "unit"),
-              "black": (0.1, "unit")},
+    "board": {"kind": (None, "str"), "squares": ([10, 7], "int2"), "square_mm": (100.0, "pos"),
+              "white": (0.9, "unit"), "black": (0.1, "unit"), "dictionary": (None, "str"),
+              "marker_ratio": (None, "pos")},
     "poses": {"mode": ("uniform", "str"), "count": (None, "int"), "zenith_deg": ([0.0, 135.0], "range"),
               "azimuth_deg": ([0.0, 360.0], "range"), "distance_mm": (None, "range"), "tilt_deg": ([0.0, 50.0], "range"),
               "max_view_deg": (70.0, "pos"),
@@ -80,6 +92,8 @@ _SCHEMA = {
                "psf": (None, "str"), "psf_sha256": (None, "str"), "noise": (0.0, "nonneg"), "shot_noise": (0.0, "nonneg"), "bit_depth": ("float", "depth")},
 }
 _UNIFORM_DEFAULTS = {"count": 60, "distance_mm": [900.0, 2500.0]}
+_CHARUCO_DEFAULTS = {"dictionary": "DICT_5X5_1000", "marker_ratio": 0.75}
+BOARD_KINDS = ("chessboard", "charuco")
 SAMPLERS = ("stratified", "independent", "grid")
 
 
@@ -174,7 +188,8 @@ def _check_consistency(d: dict) -> None:
     sx, sy = b["squares"]
     if sx < 2 or sy < 2:
         raise SceneError(f"board.squares must be at least [2, 2] (one inner corner), got {b['squares']}")
-    if (sx + sy) % 2 == 0:
+    _check_board_kind(b)
+    if b.get("kind") != "charuco" and (sx + sy) % 2 == 0:
         raise SceneError(f"board.squares = {b['squares']}: one count must be even and one odd, "
                          "or the pattern is 180-degree symmetric and its orientation ambiguous")
     if b["white"] <= b["black"]:
@@ -239,14 +254,40 @@ def _check_consistency(d: dict) -> None:
         r["psf"], r["psf_sha256"] = str(path), digest
 
 
+def _check_board_kind(b: dict) -> None:
+    """kind and its keys: the chessboard's canonical form has none of them; a ChArUco board gets
+    its defaults and must be drawable (scenes.board.CharucoBoard)."""
+    kind = b.get("kind", "chessboard")
+    if kind not in BOARD_KINDS:
+        raise SceneError(f"board.kind must be one of {', '.join(BOARD_KINDS)}, got {kind!r}")
+    if kind == "chessboard":
+        b.pop("kind", None)
+        for k in _CHARUCO_DEFAULTS:
+            if k in b:
+                raise SceneError(f"board.{k} belongs to kind \"charuco\", not to the chessboard")
+        return
+    for k, v in _CHARUCO_DEFAULTS.items():
+        b.setdefault(k, v)
+    try:
+        _make_board(b)
+    except ValueError as exc:
+        raise SceneError(f"board: {exc}") from None
+
+
+def _make_board(b: dict) -> Board:
+    args = (tuple(b["squares"]), b["square_mm"], b["white"], b["black"])
+    if b.get("kind") == "charuco":
+        return CharucoBoard(*args, dictionary=b["dictionary"], marker_ratio=b["marker_ratio"])
+    return Board(*args)
+
+
 class Scene:
     """A validated scene: attribute access to its tables, canonical TOML, lens-dependent checks."""
 
     def __init__(self, d: dict, source: str = "scene"):
         self.source = source
         self.data = _normalise(d)
-        b = self.data["board"]
-        self.board = Board(tuple(b["squares"]), b["square_mm"], b["white"], b["black"])
+        self.board = _make_board(self.data["board"])
 
     seed = property(lambda self: self.data["seed"])
     name = property(lambda self: self.data.get("name", ""))
