@@ -246,8 +246,10 @@ class RenderBusy(HhcalError):
 
 
 @contextlib.contextmanager
-def render_lock(out_dir: Path):
-    """Hold the folder's lock file for the duration of a render, or refuse at once.
+def render_lock(out_dir: Path, *, wait: bool = False, progress: bool = False):
+    """Hold the folder's lock file for the duration of a render, or refuse at once (wait=False,
+    a user's `hhcal render`); wait=True (the content-addressed cache, render_cached) waits for the
+    holder to end instead, and says so on stderr with progress.
 
     flock: the kernel drops the lock when its process ends, however it ends, so the lock of a
     killed render is free at once (its stale file is simply taken over). The file is removed on
@@ -261,9 +263,16 @@ def render_lock(out_dir: Path):
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "unknown process"
-            os.close(fd)
-            raise RenderBusy(f"{out_dir}: another render is writing this folder ({holder}); wait for it to end "
-                             "or render into another folder") from None
+            if not wait:
+                os.close(fd)
+                raise RenderBusy(f"{out_dir}: another render is writing this folder ({holder}); wait for it to end "
+                                 "or render into another folder") from None
+            _progress(f"render: waiting for {holder}, which is rendering {out_dir}", progress)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)              # blocks until the holder releases or dies
+            except BaseException:
+                os.close(fd)
+                raise
         try:
             mine = os.fstat(fd).st_ino == os.stat(path).st_ino
         except FileNotFoundError:
@@ -336,13 +345,25 @@ def _commit(stage: Path, out_dir: Path, names: list, manifest: dict) -> None:
     atomic_write_text(out_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n")
 
 
-def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool = False) -> Path:
+def _log_render(out_dir: Path, key: str, hit: bool, seconds: float) -> None:
+    """One JSON line per call into $HHCAL_RENDER_LOG when it is set (profiling: renders per data set)."""
+    log = os.environ.get("HHCAL_RENDER_LOG")
+    if log:
+        line = json.dumps({"key": key[:12], "out": str(out_dir), "hit": hit, "s": round(seconds, 3),
+                           "pid": os.getpid()}) + "\n"
+        with open(log, "a") as f:
+            f.write(line)
+
+
+def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool = False,
+                   wait: bool = False) -> Path:
     """Render a data set (SPEC 5) into out_dir and return it; a cache hit returns at once.
 
     lens: a LensModel or a spec for lens_models.resolve (None: the scene's `lens`); scene: a
     Scene or a scene file path.
 
-    One render at a time per folder (a lock file; a second is refused with its holder). Every
+    One render at a time per folder (a lock file; a second is refused with its holder, or with
+    wait=True waits for it and then finds its data set: a cache hit). Every
     file is written into a staging folder first and hashed there; only a render that finished
     moves its files into place and writes the manifest, so a failed or killed render leaves the
     previous data set (or nothing) behind, and a folder is never complete with mixed files.
@@ -360,9 +381,10 @@ def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool =
     out_dir.mkdir(parents=True, exist_ok=True)
     stage = None
     try:
-        with render_lock(out_dir):
+        with render_lock(out_dir, wait=wait, progress=progress):
             if not force and cached(out_dir, key):
                 _progress(f"render: {out_dir} is up to date (cache key {key[:12]})", progress)
+                _log_render(out_dir, key, True, time.perf_counter() - t_start)
                 return out_dir
             _check_inputs_outside(out_dir, lens_spec, scene_spec)
             _sweep_stale(out_dir)
@@ -416,7 +438,23 @@ def render_dataset(lens, scene, out_dir, *, progress: bool = True, force: bool =
                 out_dir.rmdir()                  # only if empty: a folder this failed render made
         raise
     _progress(f"render: wrote {n} images to {out_dir} in {manifest['timings']['total_s']:.1f} s", progress)
+    _log_render(out_dir, key, False, time.perf_counter() - t_start)
     return out_dir
+
+
+def cache_dir(lens, scene, cache_root) -> Path:
+    """Where render_cached keeps the data set of lens + scene: cache_root/<its cache key>."""
+    sc = load_scene(scene)
+    return Path(cache_root) / cache_key(sc.lens_for_render(lens if lens is not None else sc.lens), sc)[:24]
+
+
+def render_cached(lens, scene, cache_root, *, progress: bool = True) -> Path:
+    """The data set of lens + scene in a content-addressed cache (cache_dir), rendered once.
+    Processes that ask for the same data set at once (test workers, sweep cells) wait for the one
+    that renders it and then read it (render_dataset with wait=True); a complete set is a cache
+    hit. Readers must not change the folder: it is shared."""
+    sc = load_scene(scene)
+    return render_dataset(lens, sc, cache_dir(lens, sc, cache_root), progress=progress, wait=True)
 
 
 # --- command line ----------------------------------------------------------------------------

@@ -137,6 +137,51 @@ def test_a_held_lock_refuses_and_a_dead_holders_lock_is_taken_over(tmp_path, cap
     assert not lock.exists()
 
 
+RENDER_CACHED = """
+import sys
+from harness.render import render_cached
+print(render_cached(None, sys.argv[1], sys.argv[2], progress=True))
+"""
+
+
+def test_the_cache_waits_for_a_render_of_the_same_set_and_then_reuses_it(tmp_path):
+    """render_cached (the path of test workers and sweeps) does not refuse a busy folder as a user's
+    `hhcal render` does (test above): two processes asking for one data set while its folder's lock is
+    held both wait; once it is free, exactly one renders and the other finds its complete set (a cache
+    hit, its files untouched), both exit 0 with the same folder, and nothing is left half-written."""
+    import fcntl
+
+    scene = write_scene(tmp_path / "s.toml", seed=21)
+    root = tmp_path / "cache"
+    folder = hr.cache_dir(None, scene, root)
+    folder.mkdir(parents=True)
+    lock = folder / hr.LOCK
+    lock.write_text("pid 424242 (this test)\n")
+    fd = os.open(lock, os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    log = tmp_path / "renders.jsonl"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+               HHCAL_RENDER_LOG=str(log))
+    procs = [subprocess.Popen([sys.executable, "-c", RENDER_CACHED, str(scene), str(root)], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    try:
+        for p in procs:                             # each says it waits for the holder, and keeps waiting
+            line = p.stderr.readline()
+            assert "waiting for pid 424242" in line and p.poll() is None, line
+        assert not (folder / "manifest.json").exists()
+    finally:
+        os.close(fd)                                # the holder ends without a data set
+    results = [(p.wait(timeout=300), p.stdout.read(), p.stderr.read()) for p in procs]
+    assert [rc for rc, _, _ in results] == [0, 0], results
+    assert {out.strip() for _, out, _ in results} == {str(folder)}
+    calls = [json.loads(x) for x in log.read_text().splitlines()]
+    assert sorted(c["hit"] for c in calls) == [False, True], calls
+    load_dataset(folder)
+    assert not list(folder.glob(".staging-*")) and not lock.exists()
+    again = snapshot(folder)
+    assert hr.render_cached(None, scene, root, progress=False) == folder and snapshot(folder) == again
+
+
 def test_a_failed_render_leaves_nothing_and_keeps_the_previous_set(tmp_path, capsys, ds):
     bad = write_scene(tmp_path / "bad.toml", variant="llvm_no_such_variant")
     fresh = tmp_path / "fresh"
