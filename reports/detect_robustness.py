@@ -16,7 +16,8 @@ so many cases pool into one table.
   sigma_px there, and their ratio.
 
 checks() gives the issue's checks with their numbers: the whole boards' rate in every bin to
-120 degrees (>= 0.95), wrong ids (0), RMS <= 1.5x the median sigma_px in every bin.
+120 degrees (>= 0.95), wrong ids (0), RMS <= 1.5x the median sigma_px in every bin that holds at
+least MIN_RMS_CORNERS correct detections.
 """
 from __future__ import annotations
 
@@ -33,6 +34,8 @@ WRONG_ID_FRACTION = 0.5
 BIN_COLUMNS = ["zenith_lo", "zenith_hi", "whole_visible", "whole_found", "whole_rate", "cut_visible", "cut_found",
                "cut_rate", "detected", "wrong_ids", "rms_coord", "sigma_median", "rms_over_sigma"]
 RATE_TO_DEG, MIN_RATE, SIGMA_FACTOR = 120.0, 0.95, 1.5
+MIN_RMS_CORNERS = 20     # bins with fewer correct detections are reported, not judged: with 20 corners (40
+                         # coordinates) an RMS 1.5x a right sigma has chi-square odds below 1e-5
 KEYS = ["seed", "pose"]
 
 
@@ -133,12 +136,32 @@ def bin_table(truth: pd.DataFrame, corners: pd.DataFrame, bin_deg: float = 10.0)
     return pd.DataFrame(rows, columns=BIN_COLUMNS)
 
 
+BOARD_COLUMNS = ["seed", "pose", "board", "visible", "found", "wrong_ids", "zenith_min", "zenith_max", "ok", "reason"]
+
+
+def board_table(truth: pd.DataFrame, corners: pd.DataFrame, report: pd.DataFrame | None = None) -> pd.DataFrame:
+    """One row per board (seed, pose): whole or cut, visible / found corners, wrong ids, the
+    visible corners' zenith range, and the detector's own verdict (ok, reason) from its report."""
+    lab = label_detections(truth, corners)
+    vis = visible_corners(truth, lab)
+    g = vis.groupby(KEYS)
+    out = pd.DataFrame({"board": g["board"].first(), "visible": g.size(), "found": g["found"].sum(),
+                        "zenith_min": g["zenith_deg"].min(), "zenith_max": g["zenith_deg"].max()})
+    out["wrong_ids"] = lab.groupby(KEYS)["wrong"].sum().reindex(out.index).fillna(0).astype(int)
+    out = out.reset_index()
+    if report is not None:
+        out = out.merge(report[KEYS + ["ok", "reason"]], on=KEYS, how="left")
+    else:
+        out["ok"], out["reason"] = np.nan, ""
+    return out[BOARD_COLUMNS]
+
+
 def checks(table: pd.DataFrame) -> dict:
     """The issue's checks on a bin table, each with its number and whether it holds."""
     upto = table[(table["zenith_hi"] <= RATE_TO_DEG) & (table["whole_visible"] > 0)]
     pooled = upto["whole_found"].sum() / max(upto["whole_visible"].sum(), 1)
     worst = upto.loc[upto["whole_rate"].idxmin()] if len(upto) else None
-    have = table[table["detected"] > 0]
+    have = table[table["detected"] >= MIN_RMS_CORNERS]
     ratio = have.loc[have["rms_over_sigma"].idxmax()] if len(have) else None
     cut = table["cut_visible"].sum()
     return {

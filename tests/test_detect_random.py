@@ -106,7 +106,8 @@ def test_random_scene_valid_and_its_file_reproduces_it(seed):
     assert (sx + sy) % 2 == 1
     lo, hi = scene.poses["distance_mm"]
     assert DISTANCE_MM[0] <= lo < hi <= DISTANCE_MM[1]
-    assert scene.poses["zenith_deg"] == [0.0, lens.max_zenith_deg]
+    z1 = scene.poses["zenith_deg"][1]
+    assert z1 == lens.max_zenith_deg if RL.describe(lens)["circle_fits"] else 0 < z1 <= lens.max_zenith_deg
     poses = generate_poses(scene, lens)
     again = generate_poses(load_scene(__import__("tomllib").loads(scene.to_toml())), lens)
     pd.testing.assert_frame_equal(poses, again)
@@ -120,6 +121,38 @@ def test_random_scene_valid_and_its_file_reproduces_it(seed):
     assert ((dist >= lo - 1e-6) & (dist <= hi + 1e-6)).all()
     P = np.einsum("nij,kj->nki", R, scene.board.corners_board()) + t[:, None]
     assert (view_angle_deg(P, R) <= scene.poses["max_view_deg"] + 1e-9).all()
+
+
+@pytest.mark.parametrize("seed", [1, 8, 10, 0])       # three lenses whose circle the sensor cuts, one inside it
+def test_scene_zenith_reaches_the_sensor_edge(seed):
+    """Board centres reach the largest zenith whose whole azimuth circle lies on the sensor: just
+    inside it every azimuth projects onto the sensor, just beyond it (when that is inside the field)
+    some azimuth falls off."""
+    lens = RL.random_lens(seed)
+    z1 = random_scene(seed, lens).poses["zenith_deg"][1]
+    phi = np.linspace(0, 2 * np.pi, 3600, endpoint=False)
+
+    def share_on(zd):
+        z = np.radians(zd)
+        q, ok = lens.project(1e6 * np.stack([np.sin(z) * np.cos(phi), np.sin(z) * np.sin(phi), np.full(phi.shape, np.cos(z))], -1))
+        return (ok & lens.in_sensor(np.where(ok[:, None], q, 0.0))).mean()
+
+    assert share_on(z1 - 0.05) == 1.0
+    if RL.describe(lens)["circle_fits"]:
+        assert z1 == lens.max_zenith_deg
+    else:
+        assert z1 < lens.max_zenith_deg - 0.1 and share_on(z1 + 0.1) < 1.0
+
+
+def test_random_charuco_scene():
+    lens = RL.random_lens(2, size_px=(640, 800))
+    chess, charuco = random_scene(2, lens, 4), random_scene(2, lens, 4, kind="charuco")
+    assert charuco.board.kind == "charuco" and "kind" not in chess.data["board"]
+    assert charuco.board.marker_ratio in (0.6, 0.7, 0.75, 0.8)
+    pd.testing.assert_frame_equal(generate_poses(charuco, lens),
+                                  generate_poses(load_scene(__import__("tomllib").loads(charuco.to_toml())), lens))
+    with pytest.raises(Exception, match="kind"):
+        random_scene(2, lens, 4, kind="aprilgrid")
 
 
 # --- the measurement on synthetic detections ----------------------------------------------
@@ -203,3 +236,26 @@ def test_suite_covers_the_field_and_both_board_kinds(suite):
     tab, cases = suite
     assert tab["whole_visible"].sum() > 0 and tab["cut_visible"].sum() > 0
     assert {c.lens.model_name for c in cases} == set(RL.MODELS)
+
+
+def _table_text(tab):
+    return "\n" + DR.markdown(tab)
+
+
+def test_whole_boards_found_to_120_deg(suite):
+    """>= 95% of the visible corners of boards wholly inside the image circle, in every bin to 120 deg."""
+    tab, _ = suite
+    c = DR.checks(tab)
+    assert c["rate_ok"], f"{c}{_table_text(tab)}"
+
+
+def test_no_wrong_ids_on_whole_or_cut_boards(suite):
+    """Zero wrong ids: boards cut by the rim are rejected or correctly labelled, never mislabelled."""
+    tab, _ = suite
+    assert tab["wrong_ids"].sum() == 0, _table_text(tab)
+
+
+def test_rms_within_1p5_sigma_in_every_bin(suite):
+    tab, _ = suite
+    c = DR.checks(tab)
+    assert c["rms_ok"], f"{c}{_table_text(tab)}"
