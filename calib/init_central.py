@@ -33,6 +33,8 @@ from lens_models.poly import horner
 
 from common.rotations import matrix_to_rodrigues
 
+from .blocks import Groups
+
 
 @dataclass
 class CentralInit:
@@ -46,13 +48,11 @@ class CentralInit:
 
 def _view_sums(view, rows, K):
     """sum over each view's observations of rows[i]^T rows[i]: (K, m, m); view sorted, every view present."""
-    outer = rows[:, :, None] * rows[:, None, :]
-    starts = np.searchsorted(view, np.arange(K))
-    return np.add.reduceat(outer, starts, axis=0)
+    return Groups(view, K).gram(rows)
 
 
 def _view_total(view, values, K):
-    return np.add.reduceat(values, np.searchsorted(view, np.arange(K)), axis=0)
+    return Groups(view, K).total(values)
 
 
 def _partial_extrinsics(view, Xb, x, y, K):

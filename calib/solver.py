@@ -22,6 +22,8 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
+from .blocks import Groups
+
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 
 
@@ -86,17 +88,20 @@ class ArrowJacobian:
         return sp.csr_matrix((data, cols.ravel(), np.arange(0, m * (G + b) + 1, G + b)), shape=self.shape)
 
     def normal(self, w, r):
-        """(Agg, Agp (G, K*b), App (K, b, b), g) of J^T W J and J^T W r."""
-        K = self.n_blocks
-        starts = np.searchsorted(self.block_of_row, np.arange(K))
-        wJg, wJb = self.Jg * w[:, None], self.Jb * w[:, None]
-        Agg = np.einsum("mi,mj->ij", wJg, self.Jg)
-        Agp = np.add.reduceat(wJg[:, :, None] * self.Jb[:, None, :], starts, axis=0)    # (K, G, b)
-        App = np.add.reduceat(wJb[:, :, None] * self.Jb[:, None, :], starts, axis=0)
+        """(Agg, Agp (G, K*b), App (K, b, b), g) of J^T W J and J^T W r.
+
+        The block rows spread block-diagonally into one sparse matrix S (calib.blocks), so
+        Agp = (S^T W Jg)^T, App = S^T W Jb and the blocks' gradient S^T W r are three sparse
+        products: no (m, G, b) array of outer products."""
+        S = Groups(self.block_of_row, self.n_blocks).spread(self.Jb)
+        wJg = self.Jg * w[:, None]
+        b = self.Jb.shape[1]
         wr = w * r
-        g = np.concatenate([np.einsum("mi,m->i", self.Jg, wr),
-                            np.add.reduceat(self.Jb * wr[:, None], starts, axis=0).ravel()])
-        return Agg, np.transpose(Agp, (1, 0, 2)).reshape(self.Jg.shape[1], -1), App, g
+        Agg = wJg.T @ self.Jg
+        Agp = np.asarray(S.T @ wJg).T
+        App = np.asarray(S.T @ (self.Jb * w[:, None])).reshape(self.n_blocks, b, b)
+        g = np.concatenate([self.Jg.T @ wr, S.T @ wr])
+        return Agg, np.ascontiguousarray(Agp), App, g
 
 
 def _as_csr(J):

@@ -253,8 +253,10 @@ class RadialModel(LensModel):
         """First sign change of g on a dense grid, for points near a moving pupil."""
         nodes = np.linspace(0.0, self.rho_max, _NEAR_SCAN)
         ro, zo, dr, dz = self.meridian(nodes)
-        g = (r[:, None] - ro) * dz - (z[:, None] - zo) * dr
-        front = (r[:, None] - ro) * dr + (z[:, None] - zo) * dz > 0
+        # g and the front test are affine in (r, z): one (n, 3) x (3, nodes) product each
+        pts = np.column_stack([r, z, np.ones_like(r)])
+        g = pts @ np.stack([dz, -dr, zo * dr - ro * dz])
+        front = pts @ np.stack([dr, dz, -(ro * dr + zo * dz)]) > 0
         cross = (g[:, :-1] > 0) & (g[:, 1:] <= 0) & (front[:, :-1] | front[:, 1:])
         hit = cross.any(axis=1)
         k = np.argmax(cross, axis=1)
