@@ -7,7 +7,10 @@ with zenith below 85 degrees (cv2's fisheye model ends at 90), and again below 7
 (where cv2 still converges on this lens). Prints a markdown table with ratios to
 cv2.fisheye.calibrate. Timings never go into tests; this is where they live.
 
-    python -m benchmarks.bench_calib [--poses 60] [--repeat 3] [--scale 1.0] [--seed 1]
+    python -m benchmarks.bench_calib [--poses 60] [--repeat 3] [--scale 1.0] [--seed 1] [--profile]
+
+--profile: the AME pipeline once on the same corners, its stage table and hot spots
+(benchmarks.profile_calib) instead of the comparison.
 """
 from __future__ import annotations
 
@@ -21,6 +24,8 @@ import numpy as np
 import calib
 import lens_models as lm
 from calib.synthetic import synthetic_set
+
+from .profile_calib import profile_ame, tables
 
 
 def _best_time(fn, repeat):
@@ -54,11 +59,16 @@ def _restricted(corners, zmax):
     return n[n.groupby("pose")["corner"].transform("size") >= 8]
 
 
-def run_bench(poses=60, repeat=3, scale=1.0, seed=1, noise=0.1, limits=(85.0, 75.0)):
-    """Rows (fit, corners, n, seconds, rms per point or None, reference seconds) and the AME result."""
+def bench_corners(poses=60, scale=1.0, seed=1, noise=0.1):
+    """(truth lens, corners table) of the benchmark's case."""
     lens = lm.resolve(f"pancam_like@{scale:g}") if scale != 1 else lm.resolve("pancam_like")
     print(f"bench-calib: {poses} poses of pancam_like {lens.image_size[0]} px, noise {noise} px", file=sys.stderr)
-    _, corners = synthetic_set(lens, poses, seed, noise_px=noise)
+    return lens, synthetic_set(lens, poses, seed, noise_px=noise)[1]
+
+
+def run_bench(poses=60, repeat=3, scale=1.0, seed=1, noise=0.1, limits=(85.0, 75.0)):
+    """Rows (fit, corners, n, seconds, rms per point or None, reference seconds) and the AME result."""
+    lens, corners = bench_corners(poses, scale, seed, noise)
     size = lens.image_size
     f_guess = abs(float(lens.poly[0]))
     rows, ref = [], None
@@ -100,7 +110,14 @@ def main(argv=None) -> int:
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--scale", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--profile", action="store_true", help="AME's stage table and hot spots (benchmarks.profile_calib)")
     a = p.parse_args(argv)
+    if a.profile:
+        lens, corners = bench_corners(a.poses, a.scale, a.seed)
+        rows, hot, total, res = profile_ame(corners, lens.image_size)
+        print(tables(rows, hot, total))
+        print(f"\nAME: rho_s = {res.fit['rho_s']:.4f} px, {res.fit['verdict']}")
+        return 0
     rows, r_am = run_bench(a.poses, a.repeat, a.scale, a.seed)
     print(table(rows))
     print(f"\nAME: rho_s = {r_am.fit['rho_s']:.1f} px, {r_am.fit['verdict']}")

@@ -124,3 +124,28 @@ def test_rho_s_on_its_search_bound_is_recorded(tmp_path):
     calib.write_result(res, tmp_path / "R.toml")
     back = lm.load(tmp_path / "R.toml").fit
     assert back["rho_s_at_bound"] is True and back["rho_s_bound"] == lo
+
+
+def test_group_sums_equal_an_explicit_loop_and_the_dense_normal_equations():
+    """calib.blocks' sparse group products (the solver's normal equations, issue 19) against a
+    loop over groups and against the dense J^T W J of the same arrowhead Jacobian."""
+    from calib.blocks import Groups
+    from calib.solver import ArrowJacobian
+
+    rng = np.random.default_rng(19)
+    K, G, b = 7, 5, 6
+    group = np.repeat(np.arange(K), rng.integers(1, 9, K))
+    A, B = rng.normal(size=(group.size, G)), rng.normal(size=(group.size, b))
+    grp = Groups(group, K)
+    loop = np.array([A[group == k].T @ B[group == k] for k in range(K)])
+    assert np.allclose(grp.gram(A, B), loop, rtol=1e-13, atol=1e-13)
+    assert np.allclose(grp.total(A), [A[group == k].sum(0) for k in range(K)], rtol=1e-13, atol=1e-13)
+    w, r = rng.random(group.size), rng.normal(size=group.size)
+    J = ArrowJacobian(A, B, group, K)
+    dense = J.tocsr().toarray()
+    full = dense.T @ (w[:, None] * dense)
+    Agg, Agp, App, g = J.normal(w, r)
+    assert np.allclose(Agg, full[:G, :G], atol=1e-12)
+    assert np.allclose(Agp, full[:G, G:], atol=1e-12)
+    assert np.allclose(App, [full[G + b * k:G + b * (k + 1), G + b * k:G + b * (k + 1)] for k in range(K)], atol=1e-12)
+    assert np.allclose(g, dense.T @ (w * r), atol=1e-12)
