@@ -113,5 +113,7 @@ def load_dataset(directory):
 
 
 def scene_board(scene):
-    """The board of a scene, checked as a board given on the command line is."""
+    """The board of a scene, checked as a board given on the command line is (a ChArUco board as it is)."""
+    if scene.board.kind != "chessboard":
+        return scene.board
     return board_from_inner(scene.board.inner, scene.board.square_mm)

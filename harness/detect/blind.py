@@ -13,6 +13,7 @@ import numpy as np
 
 from scenes.board import Board
 
+from .charuco import detect_charuco, is_charuco
 from .finders import FINDERS, search
 from .grid import check_rows, grid_handedness, place_missing
 from .images import ImageError, to_uint8
@@ -44,6 +45,8 @@ def find_grid(img8: np.ndarray, board: Board, finders=FINDERS, valid=None):
 def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     """Find, orient, check and refine the whole board with no prior knowledge of the corners
     (valid: optional (H, W) mask of the pixels that are image, for the finders and the subpixel fit)."""
+    if is_charuco(board):                  # corners with their own ids: harness.detect.charuco
+        return detect_charuco(img, board, valid)
     nx, ny = board.inner
     grid, name = find_grid(to_uint8(img), board, valid=valid)
     if grid is None:

@@ -8,8 +8,9 @@ from pathlib import Path
 
 from common.tables import write_table
 
-from .batch import detect_dataset, detect_images, load_dataset
-from .images import DetectError, image_paths
+from .batch import detect_dataset, detect_images, load_dataset, run_images
+from .blind import detect_blind
+from .images import BOARD_SPEC, DetectError, board_from_spec, image_paths
 from .region import region_rule
 
 
@@ -22,6 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inner", nargs=2, type=int, metavar=("NX", "NY"),
                    help="inner corners of the board (a folder of real images)")
     p.add_argument("--square-mm", type=float, help="square size in mm (a folder of real images)")
+    p.add_argument("--board", metavar="SPEC", help=f"a ChArUco board (a folder of images): {BOARD_SPEC}, e.g. "
+                   "charuco:8x6:40:30:DICT_4X4_50 (squares, square and marker side in mm, cv2.aruco dictionary)")
     p.add_argument("--seed-offset-px", type=float, default=0.5, help="seeded mode: start offset from the truth, px")
     p.add_argument("--seed", type=int, default=0, help="seeded mode: seed of the random offset directions")
     p.add_argument("--mask", metavar="FILE", help="blind: the valid pixels (an image, nonzero = valid; "
@@ -40,12 +43,22 @@ def run(args) -> int:
         raise DetectError("--mask and --circle give blind detection its valid pixels; seeded mode uses the truth lens's")
     region = region_rule(args.mask, args.circle)
     is_dataset = (d / "scene.toml").is_file() or (d / "truth.csv").is_file()
-    if is_dataset and args.inner is None:
+    if args.board is not None:
+        if args.inner is not None or args.square_mm is not None:
+            raise DetectError("--board names the whole board; give it without --inner and --square-mm")
+        if args.mode != "blind":
+            raise DetectError(f"images without truth can only be detected blind, not {args.mode!r}")
+        board = board_from_spec(args.board)
+        corners, report = run_images(image_paths(d), board, lambda i, img: detect_blind(img, board, region(img)),
+                                     args.quiet)
+        is_dataset = False
+    elif is_dataset and args.inner is None:
         corners, report = detect_dataset(d, args.mode, args.seed_offset_px, args.seed, quiet=args.quiet,
                                          region=region)
     else:
         if args.inner is None or args.square_mm is None:
-            raise DetectError(f"{d}: not a data set (no scene.toml); give --inner NX NY and --square-mm S for a folder of images")
+            raise DetectError(f"{d}: not a data set (no scene.toml); give --inner NX NY and --square-mm S "
+                              "(or --board SPEC) for a folder of images")
         corners, report = detect_images(image_paths(d), args.inner, args.square_mm, args.mode, quiet=args.quiet,
                                         region=region)
     out = Path(args.out)

@@ -32,6 +32,33 @@ def board_from_inner(inner, square_mm) -> Board:
     return Board((nx + 1, ny + 1), square_mm)
 
 
+BOARD_SPEC = "charuco:SXxSY:SQUARE_MM:MARKER_MM:DICT"
+
+
+def board_from_spec(spec: str) -> Board:
+    """A board named on the command line: `charuco:SXxSY:SQUARE_MM:MARKER_MM:DICT`, e.g.
+    charuco:8x6:40:30:DICT_4X4_50 (squares, not inner corners; marker side in mm; a cv2.aruco
+    dictionary), OpenCV's ChArUco layout (scenes.board.CharucoBoard: boards drawn by OpenCV >= 4.6)."""
+    from scenes.board import CharucoBoard
+
+    parts = str(spec).split(":")
+    if len(parts) != 5 or parts[0] != "charuco":
+        raise DetectError(f"--board {spec!r}: expected {BOARD_SPEC}")
+    try:
+        sx, sy = (int(v) for v in parts[1].lower().split("x"))
+        square_mm, marker_mm = float(parts[2]), float(parts[3])
+    except ValueError:
+        raise DetectError(f"--board {spec!r}: expected {BOARD_SPEC} (SX, SY integers, sizes in mm)") from None
+    if sx < 3 or sy < 3:
+        raise DetectError(f"--board {spec!r}: a board needs at least 3 x 3 squares")
+    if not (math.isfinite(square_mm) and math.isfinite(marker_mm) and 0 < marker_mm < square_mm):
+        raise DetectError(f"--board {spec!r}: need 0 < MARKER_MM < SQUARE_MM")
+    try:
+        return CharucoBoard((sx, sy), square_mm, dictionary=parts[4], marker_ratio=marker_mm / square_mm)
+    except ValueError as exc:
+        raise DetectError(f"--board {spec!r}: {exc}") from None
+
+
 def image_paths(folder) -> list:
     """The images of a folder (IMAGE_SUFFIXES), sorted by name; DetectError if there are none."""
     folder = Path(folder)
