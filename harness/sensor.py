@@ -86,6 +86,10 @@ def _make_sensor_class(mi):
             self.size = tuple(int(x) for x in self.film().size())
             if self.size != tuple(self.lens.image_size):
                 raise HhcalError(f"{PLUGIN}: film {self.size} differs from the lens image size {self.lens.image_size}")
+            # a lens that samples its aperture (lens_models/aperture.py) takes a pupil sample per film
+            # sample (the sampler's sample3) and gives each ray its radiometric weight
+            self.through_aperture = bool(getattr(self.lens, "samples_aperture", False))
+            self.m_needs_sample_3 = self.through_aperture
             self.set_pose(np.eye(3), np.zeros(3))
 
         def set_pose(self, R, t):
@@ -105,8 +109,19 @@ def _make_sensor_class(mi):
             d = mi.Vector3f(dr.select(valid, dx, 0.0), dr.select(valid, dy, 0.0), dr.select(valid, dz, 1.0))
             return mi.Point3f(self.rot @ o + self.trans), self.rot @ d, valid
 
+        def aperture_rays(self, u, v, sample3):
+            """World-frame rays of pixels (u, v) through the pupil point of sample3, and their weights."""
+            ox, oy, oz, dx, dy, dz, weight = self.lens.aperture_rays(u, v, sample3.x, sample3.y, ops=self.ops)
+            valid = weight > 0.0
+            o = mi.Vector3f(ox, oy, oz)
+            d = mi.Vector3f(dr.select(valid, dx, 0.0), dr.select(valid, dy, 0.0), dr.select(valid, dz, 1.0))
+            return mi.Point3f(self.rot @ o + self.trans), self.rot @ d, weight
+
         def sample_ray(self, time, sample1, sample2, sample3, active=True):
             w, h = self.size
+            if self.through_aperture:
+                o, d, weight = self.aperture_rays(sample2.x * w - 0.5, sample2.y * h - 0.5, sample3)
+                return mi.Ray3f(o, d, time, []), mi.Spectrum(weight)
             o, d, valid = self.camera_rays(sample2.x * w - 0.5, sample2.y * h - 0.5)
             ray = mi.Ray3f(o, d, time, [])
             return ray, mi.Spectrum(dr.select(valid, 1.0, 0.0))

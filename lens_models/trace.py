@@ -219,7 +219,9 @@ def step(s: _Surf, p, d, valid, frame, ops, reverse: bool, why=None):
 class System:
     """A prescription (prescription.Prescription) compiled for tracing, with its image plane and sensor placement."""
 
-    def __init__(self, presc, image_shift_mm: float = 0.0, clip: bool = False):
+    def __init__(self, presc, image_shift_mm: float = 0.0, clip: bool = False, apertures=None):
+        """apertures (optional): a clip radius per row, the stop included (None: that row
+        unclipped); given, it replaces the clip rule (aperture sampling, lens_models/aperture.py)."""
         self.presc = presc
         self.image_z = presc.paraxial_image_z() + float(image_shift_mm)
         fr, (Rs, Ts) = frames(presc, self.image_z)
@@ -228,6 +230,8 @@ class System:
         self.surfs = []
         for i, (s, (R, T)) in enumerate(zip(presc.surfaces, fr)):
             sd = float(s.semi_diameter) if (clip and s.kind != "stop") else None
+            if apertures is not None:
+                sd = None if apertures[i] is None else float(apertures[i])
             self.surfs.append(_Surf(i + 1, float(s.curvature), float(s.conic), tuple(float(a) for a in s.asphere), _tup(R),
                                     tuple(float(x) for x in T), float(before[i]), float(after[i]), sd))
         n_img = float(after[-1])
@@ -246,12 +250,17 @@ class System:
 
     def to_sensor(self, wx, wy, ops=NUMPY, why=None):
         """Sensor-frame point (xs, ys) where the stop ray lands, and validity."""
+        p, _, valid = self.to_sensor_ray(wx, wy, ops, why)
+        return p[0], p[1], valid
+
+    def to_sensor_ray(self, wx, wy, ops=NUMPY, why=None):
+        """The stop ray at the sensor, sensor frame: (point, direction, valid)."""
         p, d, valid = self.stop_ray(wx, wy, ops)
         frame = self.stop_surf
         for s in self.surfs[self.stop + 1:] + [self.sensor]:
             p, d, valid = step(s, p, d, valid, frame, ops, False, why)
             frame = s
-        return p[0], p[1], valid
+        return p, d, valid
 
     def to_object(self, wx, wy, ops=NUMPY, why=None, local=False):
         """Object-space chief ray: its point on row 1 and unit direction out into the scene, lens
@@ -267,6 +276,36 @@ class System:
         p, d = to_lens(frame, p, d)
         return p, d, valid
 
+    # --- any ray from the sensor (aperture sampling) ---------------------------------------
+    def from_sensor(self, p, d, ops=NUMPY, heights=None):
+        """A ray given in the sensor's frame (point on the film, direction toward the lens)
+        traced back through every row, clipped where this system clips: (point, direction,
+        valid) in row 1's frame, the direction out into the scene. heights (a list, numpy):
+        gets each row's hit radius^2 in its own frame, rows from the last to the first."""
+        valid = True
+        frame = self.sensor
+        for s in reversed(self.surfs):
+            p, d, valid = step(s, p, d, valid, frame, ops, True)
+            if heights is not None:
+                heights.append(p[0] * p[0] + p[1] * p[1])
+            frame = s
+        return p, d, valid
+
+    def from_object(self, p, d, ops=NUMPY):
+        """A ray given in the lens frame (in front of row 1, direction toward the lens) traced
+        forward through every row to the sensor: (sensor-frame point, direction, valid)."""
+        valid = True
+        frame = LENS
+        for s in self.surfs + [self.sensor]:
+            p, d, valid = step(s, p, d, valid, frame, ops, False)
+            frame = s
+        return p, d, valid
+
+    def camera_ray(self, frame, p, d):
+        """A ray given in `frame` as the camera frame's (point, direction), the offsets in double."""
+        cam = Frame((1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0), (0.0, 0.0, self.z_pupil))   # x_lens = R x_cam + T
+        return change_frame(frame, cam, p, d)
+
     def to_camera(self, p, d):
         """Lens frame -> camera frame (SPEC 3.1): x = X, y = -Y, z = z_pupil - Z (a rotation by pi about x)."""
         return (p[0], -p[1], self.z_pupil - p[2]), (d[0], -d[1], -d[2])
@@ -274,8 +313,7 @@ class System:
     def object_ray_camera(self, wx, wy, ops=NUMPY):
         """to_object in the camera frame, the frame offsets taken in double precision."""
         p, d, valid, frame = self.to_object(wx, wy, ops, local=True)
-        cam = Frame((1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0), (0.0, 0.0, self.z_pupil))   # x_lens = R x_cam + T
-        p, d = change_frame(frame, cam, p, d)
+        p, d = self.camera_ray(frame, p, d)
         return p, d, valid
 
 

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import chief_ray_table
+from . import aperture, chief_ray_table
 from . import traced_facts
 from . import traced_render_table as render_table
 from .base import LensModel, file_floats, register
@@ -69,10 +69,8 @@ class TracedModel(NoParams, LensModel):
         self.pitch = positive(pixel_pitch_mm, "traced.pixel_pitch_mm")
         if sampling not in SAMPLINGS:
             raise LensFileError(f"traced.sampling must be \"chief\" or \"aperture\", got {sampling!r}")
-        if sampling == "aperture":
-            raise LensFileError("traced.sampling = \"aperture\" (rays over the exit pupil) is not implemented yet; "
-                                "use \"chief\"")
         self.sampling = sampling
+        self.samples_aperture = sampling == "aperture"     # the sensor asks this: aperture_rays, not unproject
         self.f_number = None if f_number is None else positive(f_number, "traced.f_number")
         self.focus_mm = None if focus_mm is None else positive(focus_mm, "traced.focus_mm")
         self.clip = bool(clip_semi_diameters)
@@ -91,6 +89,38 @@ class TracedModel(NoParams, LensModel):
         self.nominal_system = self.system if self.symmetric else System(prescription.nominal(), shift, self.clip)
         self._table, self._g, self.w_end = chief_ray_table.build(
             self.nominal_system, self.image_size, self.center, self.max_zenith_deg, self.pitch, self.name, check)
+        self._pupil = None
+
+    # --- rendering through the aperture (aperture.py) -------------------------------------------
+    @property
+    def pupil(self) -> aperture.PupilSampler:
+        """The exit-pupil sampler of this lens (built on first use): clear apertures, the stop
+        scaled to f_number, the image plane of focus_mm / image_plane_shift_mm."""
+        if self._pupil is None:
+            sysm = aperture.aperture_system(self.prescription, self.shift, self.f_number)
+            nominal = sysm if self.symmetric else aperture.aperture_system(self.prescription.nominal(), self.shift,
+                                                                           self.f_number)
+            self._pupil = aperture.PupilSampler(sysm, nominal, self._table.rho_max * self.pitch,
+                                                lambda r: self._g(r) * r)
+        return self._pupil
+
+    def aperture_rays(self, u, v, s1, s2, ops=NUMPY):
+        """Rays of film samples (u, v) through the exit pupil, s1, s2 uniform in [0, 1): camera-frame
+        origin and direction components and the radiometric weight (0: vignetted or outside the
+        image circle; 1 on the axis of a white scene). Any sampling setting: this is the render's path
+        when sampling = "aperture"."""
+        p = float(self.pitch)
+        xs = -(u - float(self.center[0])) * p
+        ys = (v - float(self.center[1])) * p
+        o, d, weight = self.pupil.rays(xs, ys, s1, s2, ops)
+        return o[0], o[1], o[2], d[0], d[1], d[2], weight
+
+    def relative_illumination(self, fields_deg, n: int = 128):
+        """The aperture render's expected value of a white scene at the chief rays' image heights
+        of field angles fields_deg (meridional, nominal lens)."""
+        w = self.w_of_field(np.radians(np.asarray(fields_deg, dtype=np.float64)))
+        h, _, _, _ = chief_ray_table.meridional(self.nominal_system, w)
+        return self.pupil.illumination(h, n)
 
     # --- what other code asks of radial lenses (symmetric prescriptions only) -------------------
     def _radial(self, what):

@@ -7,8 +7,11 @@ Lens file ([traced] table; SPEC 3.1's keys plus three this module adds):
     prescription_sha256 = "..."             # written on save; a changed prescription is refused on load
     pixel_pitch_mm = 0.0115
     image_plane_shift_mm = 0.0              # from the paraxial focus, + away from the lens
-    sampling = "chief"                      # "aperture" is refused: not implemented yet
-    f_number = 2.8                          # accepted and kept (used by "aperture" sampling, later)
+    sampling = "chief"                      # "chief": the chief ray per film sample (the truth; unproject
+                                            # is always this); "aperture": rays over the exit pupil, clear
+                                            # apertures derived from a trace (lens_models/aperture.py)
+    f_number = 2.8                          # scales the stop radius by design f-number / f_number
+                                            # ("aperture" sampling; default: the design's stop)
     focus_mm = 2000.0                       # object distance from the entrance pupil in focus: sets
                                             # the image plane by a paraxial solve (overrides the shift)
     clip_semi_diameters = false             # true: chief rays clipped by the stored semi-diameters

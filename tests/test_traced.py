@@ -277,8 +277,14 @@ def test_lens_file_load_save_relative_path_and_errors(presc, draw, tmp_path, rng
     lm.save(md, tmp_path / "d3.toml")
     np.testing.assert_array_equal(lm.load(tmp_path / "d3.toml").unproject(q).direction, md.unproject(q).direction)
     text = f.read_text()
-    cases = [(text.replace('"chief"', '"aperture"'), r'sampling = "aperture" \(rays over the exit pupil\) is not implemented yet'),
-             (text.replace('"chief"', '"pinhole"'), r'sampling must be "chief" or "aperture"'),
+    g = tmp_path / "aperture.toml"
+    g.write_text(text.replace('"chief"', '"aperture"').replace("f_number = 2.8", "f_number = 5.6\nfocus_mm = 500.0"))
+    ma = lm.load(g)
+    assert ma.sampling == "aperture" and ma.f_number == 5.6 and ma.focus_mm == 500.0 and ma.samples_aperture
+    lm.save(ma, tmp_path / "aperture_again.toml")
+    mb = lm.load(tmp_path / "aperture_again.toml")
+    assert (mb.sampling, mb.f_number, mb.focus_mm, mb.shift) == ("aperture", 5.6, 500.0, ma.shift) and ma.shift > 0
+    cases = [(text.replace('"chief"', '"pinhole"'), r'sampling must be "chief" or "aperture"'),
              (text.replace("pixel_pitch_mm = 0.023", "pixel_pitch_mm = nan"), r"pixel_pitch_mm is not finite"),
              (text.replace("pixel_pitch_mm = 0.023", "pixel_pitch_mm = -0.023"), r"pixel_pitch_mm must be positive"),
              (text.replace("f_number = 2.8", "f_number = 0.0"), r"f_number must be positive"),
