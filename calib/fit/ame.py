@@ -56,7 +56,7 @@ def fit(obs, image_size, order, opts) -> Fit:
     start = len(grid) // 2
     full = AmeSearch(obs, template, opts, opts.pupil, board)
     P = full.P
-    x_alt = _inner_start(obs, image_size, order, opts, grid[start], template, board)
+    x_alt = _inner_start(obs, image_size, order, opts, grid[start], template, board, mc.center)
     if x_alt is not None:           # its poses may see the outermost corners at a larger zenith
         P_alt = BundleProblem(obs, None, 0).points(x_alt[P + len(board):])
         zen_alt = float(np.max(point_zenith_deg(P_alt)))
@@ -117,7 +117,7 @@ def _final(template, rho_s_free, rho_s):
     return declared(template, (lambda p: {RHO_S: p[P]}) if rho_s_free else (lambda p: {RHO_S: rho_s}))
 
 
-def _inner_start(obs, image_size, order, opts, rho_s, template, board):
+def _inner_start(obs, image_size, order, opts, rho_s, template, board, center):
     """A second AME start: a central fit of higher order, its polynomial reduced to `order` inside rho_s.
 
     A central polynomial of the AME's own order has to bend to follow the hyper-hemispherical

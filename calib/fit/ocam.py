@@ -13,8 +13,9 @@ from .stages import WORK_ZENITH, Fit, board_terms, central_init, declared, joint
 DEFAULT_ORDER = 4
 
 
-def fit(obs, image_size, order, opts) -> Fit:
-    init = central_init(obs, image_size, order, opts)
+def fit(obs, image_size, order, opts, center=None) -> Fit:
+    """center: start the linear init there instead of searching (calib.fit.stages.central_init)."""
+    init = central_init(obs, image_size, order, opts, center)
     say(opts, f"ocam linear init: centre ({init.center[0]:.2f}, {init.center[1]:.2f}), "
               f"angular error {np.degrees(init.error_rad):.3g} deg")
     template = OcamModel(image_size, init.center, (1.0, 0.0, 0.0), init.poly, WORK_ZENITH, check=False)

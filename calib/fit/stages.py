@@ -135,8 +135,14 @@ def joint_fit(prob, intr0, init_poses, free, opts, stages, label):
     return run_stage(prob, r1.x, free, True, opts, stages, f"{label} joint")
 
 
-def central_init(obs: Observations, image_size, order, opts):
+def central_init(obs: Observations, image_size, order, opts, center=None):
+    """The linear central solution: at a known centre (e.g. a fitted lens's) when given and
+    consistent there, else by the centre search (or at the image centre without it)."""
     w, h = image_size
+    init = None if center is None else linear_init(obs.view, obs.Xb, obs.uv, np.asarray(center, float), order,
+                                                   obs.n_views)
+    if init is not None:
+        return init
     if opts.center_search:
         init = search_center(obs.view, obs.Xb, obs.uv, image_size, order, obs.n_views)
     else:
