@@ -2,7 +2,7 @@
 
 A film point receives light through the whole exit pupil, not through one chief ray. For every
 film sample the sensor picks a point on a sampling plane (the vertex plane of the last row, a
-distance zs in front of the image plane), uniformly inside a bounding box of the light bundle
+distance zs in front of the image plane), uniformly inside an ellipse bounding the light bundle
 that reaches this film radius through every clear aperture, rotated to the film point's azimuth,
 and traces the ray film point -> plane point back through the lens to object space
 (trace.System.from_sensor). Blocked by any clear aperture, missing a surface or totally
@@ -12,15 +12,17 @@ sensor runs the same equations as numpy.
 
 Radiometry. The irradiance of a film point is E = integral of L cos(theta) d(omega) over the
 image-side bundle; with d(omega) = cos^3(theta) dA / zs^2 for a point of the plane, each sample
-carries cos^4(theta) A_box / zs^2, A_box the area of its box (a uniform density 1 / A_box).
+carries cos^4(theta) A / zs^2, A the area of its ellipse (a uniform density 1 / A).
 Divided by the on-axis value E_0 (the same integral at the centre, by quadrature at build), a
 uniformly lit white scene renders 1 at the centre and its relative illumination elsewhere.
 Media on both sides are air (no n^2 factor); Fresnel and absorption losses are left out.
 
 Bounds (bundle_bounds): per film radius, a grid around the chief ray's crossing of the plane
 (zoomed until enough rays pass), then a fine grid over the box of the passing rays; a table cell
-[r_k, r_k+1] holds the union of its two ends' boxes, widened by BOX_MARGIN (tests check that no
-passing ray falls outside).
+[r_k, r_k+1] takes the union of its two ends' boxes and the ellipse inscribed in it, grown until
+it holds both ends' passing rays and widened by BOX_MARGIN (tests check that no passing ray
+falls outside). Samples are uniform in that ellipse (the concentric disc map): a stop-limited
+pupil fills it nearly (fewer rejected samples than a box, so less noise per sample).
 
 Clear apertures (clear_apertures): the shared prescription's semi-diameters are a renderer's and
 clip the chief rays beyond about 80 degrees at rows 2, 4 and 6. The rule: trace the full bundle
@@ -45,7 +47,7 @@ _COARSE = 32            # grid of the first search per radius
 _FINE = 48              # grid over the box of the passing rays
 _NORM = 256             # grid of the on-axis integral E_0
 _MIN_PASS = 24          # fewer passing rays than this on the coarse grid: zoom in
-BOX_MARGIN = (0.03, 0.02)   # a cell's box widened by 3% of its size + 0.02 mm on each side
+BOX_MARGIN = (0.03, 0.02)   # a cell's ellipse widened by 3% of its semi-axes + 0.02 mm
 CLEAR_MARGIN = 0.01     # clear semi-diameter: 1% beyond the largest ray height of the design bundle
 _FIELDS = 40            # image heights of the clear-aperture trace
 _CLEAR: dict = {}
@@ -93,10 +95,11 @@ def _chief_crossing(sysm, zs, w):
     return p[0] + s * d[0], p[1] + s * d[1]
 
 
-def bundle_bounds(sysm: System, zs: float, r, w, heights=None):
+def bundle_bounds(sysm: System, zs: float, r, w, heights=None, points=None):
     """Boxes (m, 4: x0, x1, y0, y1) on the sampling plane holding the rays from film points (r, 0)
     (sensor frame) that pass the lens; w: the stop directions of those points' chief rays.
-    heights (a list): gets the hit radius^2 of the fine grid's rays per row, and the mask last."""
+    heights (a list): gets the hit radius^2 of the fine grid's rays per row, and the mask last;
+    points (a list): gets the fine grid (mask, x, y)."""
     r = np.asarray(r, dtype=np.float64)
     cx, cy = _chief_crossing(sysm, zs, np.asarray(w, dtype=np.float64))
     half = np.full(r.shape, 1.2 * max(s.semi_diameter for s in sysm.presc.surfaces[sysm.stop + 1:]))
@@ -122,6 +125,8 @@ def bundle_bounds(sysm: System, zs: float, r, w, heights=None):
     ok, px, py, _ = _trace_boxes(sysm, zs, r, box, _FINE, heights)
     if heights is not None:
         heights.append(ok.ravel())
+    if points is not None:
+        points.append((ok, px, py))
     fx = (box[:, 1] - box[:, 0]) / _FINE
     fy = (box[:, 3] - box[:, 2]) / _FINE
     return np.stack([np.where(ok, px, inf).min(1) - fx, np.where(ok, px, -inf).max(1) + fx,
@@ -180,6 +185,17 @@ def aperture_system(presc, shift: float, f_number=None) -> System:
 
 # --- the sampler ---------------------------------------------------------------------------------
 
+def concentric_disc(s1, s2, ops=NUMPY):
+    """Shirley and Chiu's concentric map of the unit square onto the unit disc (area-preserving,
+    so strata stay strata)."""
+    a = 2.0 * s1 - 1.0
+    b = 2.0 * s2 - 1.0
+    first = ops.abs(a) > ops.abs(b)
+    r = ops.where(first, a, b)
+    phi = ops.where(first, (math.pi / 4) * ops.safe_div(b, a), math.pi / 2 - (math.pi / 4) * ops.safe_div(a, b))
+    return r * ops.cos(phi), r * ops.sin(phi)
+
+
 class PupilSampler:
     """Pupil-bounds table of a lens over film radii [0, r_end] (mm) and the per-sample rays.
 
@@ -192,13 +208,20 @@ class PupilSampler:
         self.zs = plane_distance(sysm)
         self.r_end = float(r_end)
         r = np.linspace(0.0, self.r_end, CELLS + 1)
-        b = bundle_bounds(bounds_sysm, self.zs, r, chief_w(r))
+        pts = []
+        b = bundle_bounds(bounds_sysm, self.zs, r, chief_w(r), points=pts)
+        ok, px, py = pts[0]
         lo = np.minimum(b[:-1], b[1:])
         hi = np.maximum(b[:-1], b[1:])
-        x0, x1, y0, y1 = lo[:, 0], hi[:, 1], lo[:, 2], hi[:, 3]
-        mx = BOX_MARGIN[0] * (x1 - x0) + BOX_MARGIN[1]
-        my = BOX_MARGIN[0] * (y1 - y0) + BOX_MARGIN[1]
-        self.x0, self.x1, self.y0, self.y1 = x0 - mx, x1 + mx, y0 - my, y1 + my
+        self.cx, self.cy = (lo[:, 0] + hi[:, 1]) / 2, (lo[:, 2] + hi[:, 3]) / 2
+        ax, ay = (hi[:, 1] - lo[:, 0]) / 2, (hi[:, 3] - lo[:, 2]) / 2
+        # the ellipse in the cell's box, grown until it holds both ends' passing rays, then widened
+        scale = np.ones(CELLS)
+        for end in (slice(0, CELLS), slice(1, CELLS + 1)):
+            q = ((px[end] - self.cx[:, None]) / ax[:, None]) ** 2 + ((py[end] - self.cy[:, None]) / ay[:, None]) ** 2
+            scale = np.maximum(scale, np.sqrt(np.max(np.where(ok[end], q, 0.0), axis=1)))
+        self.ax = scale * ax * (1 + BOX_MARGIN[0]) + BOX_MARGIN[1]
+        self.ay = scale * ay * (1 + BOX_MARGIN[0]) + BOX_MARGIN[1]
         self.inv_dr = CELLS / self.r_end
         # E_0: the on-axis integral of cos^4 / zs^2 over the passing rays, midpoint rule
         box0 = b[:1].copy()
@@ -207,19 +230,23 @@ class PupilSampler:
         self.e0 = float(np.sum(np.where(ok, cos ** 4, 0.0)) * cell / self.zs ** 2)
         if not self.e0 > 0:
             raise LensFileError("no ray passes the lens on its axis: the stop is closed")
-        self.scale = (self.x1 - self.x0) * (self.y1 - self.y0) / (self.zs ** 2 * self.e0)
+        self.scale = math.pi * self.ax * self.ay / (self.zs ** 2 * self.e0)
 
     def rays(self, xs, ys, s1, s2, ops=NUMPY):
         """Film points (xs, ys) (sensor frame, mm) and uniform samples s1, s2 in [0, 1): the
         object-space rays in the camera frame (origin, direction) and their weights."""
+        ex, ey = concentric_disc(s1, s2, ops)
+        return self.disc_rays(xs, ys, ex, ey, ops)
+
+    def disc_rays(self, xs, ys, ex, ey, ops=NUMPY):
+        """rays() for points (ex, ey) of the unit disc (the ellipse's own coordinates)."""
         r = ops.sqrt(xs * xs + ys * ys)
         pos = r > 0.0
         c = ops.where(pos, ops.safe_div(xs, r), 1.0)
         s = ops.where(pos, ops.safe_div(ys, r), 0.0)
         k = ops.uniform_interval(r, 0.0, self.inv_dr, CELLS + 1)
-        x0, x1, y0, y1 = (ops.gather(t, k) for t in (self.x0, self.x1, self.y0, self.y1))
-        a = x0 + s1 * (x1 - x0)
-        b = y0 + s2 * (y1 - y0)
+        a = ops.gather(self.cx, k) + ex * ops.gather(self.ax, k)
+        b = ops.gather(self.cy, k) + ey * ops.gather(self.ay, k)
         p, d, ok, cos = film_rays(self.sysm, self.zs, xs, ys, c * a - s * b, s * a + c * b, ops)
         o, d = self.sysm.camera_ray(self.sysm.surfs[0], p, d)
         cos2 = cos * cos
@@ -227,12 +254,14 @@ class PupilSampler:
         return o, d, weight
 
     def illumination(self, r, n: int = 128):
-        """The expected weight (relative illumination) at film radii r (mm) along +x: the
-        sampler's integrand on an n x n midpoint grid over each film point's box."""
+        """The expected weight (relative illumination) at film radii r (mm) along +x: the mean
+        of the sampler's integrand over the midpoints of an n x n grid that fall in the ellipse."""
         r = np.atleast_1d(np.asarray(r, dtype=np.float64))
         a, b = _unit_grid(n)
+        a, b = 2.0 * a - 1.0, 2.0 * b - 1.0
+        a, b = a[a * a + b * b < 1.0], b[a * a + b * b < 1.0]
         xs = np.repeat(r, a.size)
-        _, _, w = self.rays(xs, 0.0 * xs, np.tile(a, r.size), np.tile(b, r.size))
+        _, _, w = self.disc_rays(xs, 0.0 * xs, np.tile(a, r.size), np.tile(b, r.size))
         return w.reshape(r.size, -1).mean(1)
 
 

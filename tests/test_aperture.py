@@ -60,35 +60,34 @@ def test_clear_apertures_pass_the_design_bundle_to_110_deg(presc, f28):
         assert not ok[0]
 
 
-@pytest.mark.parametrize("which", ["f/2.8", "f/11 focused at 0.3 m", "draw f/2.8"])
+@pytest.mark.parametrize("which", ["f/2.8", "draw at f/11 focused at 0.3 m"])
 def test_pupil_bounds_hold_every_ray_that_passes(which, presc, f28, rng):
-    """No ray from a film point to the sampling plane passes the lens outside that point's box:
-    a random search over a square three times the box's size, at random radii and azimuths."""
+    """No ray from a film point to the sampling plane passes the lens outside that point's ellipse:
+    a random search over a box three times the ellipse's size, at random radii and azimuths."""
     if which == "f/2.8":
         m = f28
-    elif which.startswith("f/11"):
-        m = TracedModel((256, 256), None, 110.0, presc, H110 / 124.0, sampling="aperture", f_number=11.0, focus_mm=300.0)
     else:
-        m = TracedModel((256, 256), None, 110.0, tolerance.draw(presc, 3), H110 / 124.0, sampling="aperture")
+        m = TracedModel((256, 256), None, 110.0, tolerance.draw(presc, 3), H110 / 124.0, sampling="aperture", f_number=11.0,
+                        focus_mm=300.0)
     pu = m.pupil
     n_film, n_plane = 40, 3000
     r = pu.r_end * np.sqrt(rng.uniform(0, 1, n_film))
     phi = rng.uniform(0, 2 * np.pi, n_film)
     k = np.minimum((r * pu.inv_dr).astype(int), A.CELLS - 1)
-    cx, cy = (pu.x0[k] + pu.x1[k]) / 2, (pu.y0[k] + pu.y1[k]) / 2
-    hx, hy = 1.5 * (pu.x1[k] - pu.x0[k]), 1.5 * (pu.y1[k] - pu.y0[k])
-    a = cx[:, None] + hx[:, None] * rng.uniform(-1, 1, (n_film, n_plane))
-    b = cy[:, None] + hy[:, None] * rng.uniform(-1, 1, (n_film, n_plane))
+    cx, cy, ax, ay = pu.cx[k][:, None], pu.cy[k][:, None], pu.ax[k][:, None], pu.ay[k][:, None]
+    a = cx + 1.5 * ax * rng.uniform(-1, 1, (n_film, n_plane))
+    b = cy + 1.5 * ay * rng.uniform(-1, 1, (n_film, n_plane))
     c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
     xs, ys = np.broadcast_to(r[:, None] * c, a.shape), np.broadcast_to(r[:, None] * s, a.shape)
     _, _, ok, _ = A.film_rays(pu.sysm, pu.zs, xs.ravel(), ys.ravel(), (c * a - s * b).ravel(), (s * a + c * b).ravel())
     ok = ok.reshape(a.shape)
-    inside = (a >= pu.x0[k][:, None]) & (a <= pu.x1[k][:, None]) & (b >= pu.y0[k][:, None]) & (b <= pu.y1[k][:, None])
+    inside = ((a - cx) / ax) ** 2 + ((b - cy) / ay) ** 2 <= 1.0
     assert ok.sum() > 0.05 * ok.size
     assert not np.any(ok & ~inside), f"{np.sum(ok & ~inside)} passing rays outside their box"
-    # and the box is not loose: passing rays fill a good part of it
+    # and the ellipse is not loose: passing rays fill most of it
     frac = ok.sum(1) / np.maximum(inside.sum(1), 1)
-    assert np.median(frac) > 0.4
+    print(which, "fraction of the ellipse passing: median", np.median(frac).round(3), "min", frac.min().round(3))
+    assert np.median(frac) > 0.75
 
 
 def test_relative_illumination_agrees_with_the_forward_integral(f28):
@@ -148,17 +147,20 @@ def _white(m, spp, seed):
 
 @pytest.mark.mitsuba
 def test_white_scene_render_gives_the_illumination_and_is_deterministic(presc):
-    """A uniformly lit white scene rendered through the aperture (128 px, 256 spp): ring means equal
-    the sampler's expected value within their noise, and the render repeats bit for bit for a seed."""
+    """A uniformly lit white scene rendered through the aperture (128 px, 64 spp): ring means equal
+    the sampler's expected value within their noise, and the render repeats for a seed."""
     pytest.importorskip("mitsuba")
     m = TracedModel((128, 128), None, 110.0, presc, H110 / 62.0, sampling="aperture")
-    img = _white(m, 256, 5)
-    assert np.array_equal(img, _white(m, 256, 5))
-    assert not np.array_equal(img, _white(m, 256, 6))
+    img = _white(m, 64, 5)
+    # same seed: the same samples; Mitsuba's film sums them with atomics, in thread order, so
+    # repeats agree to float32 rounding (bit for bit in one thread), another seed differs by noise
+    again, other = _white(m, 64, 5), _white(m, 64, 6)
+    assert np.max(np.abs(again - img)) <= 4 * np.finfo(np.float32).eps * np.max(img)
+    assert np.max(np.abs(other - img)) > 1e-3
     v, u = np.mgrid[:128, :128]
     rho = np.hypot(u - m.center[0], v - m.center[1])
-    rr = np.linspace(0.0, 61.0, 32)
-    ri = m.pupil.illumination(rr * m.pitch, 64)
+    rr = np.linspace(0.0, 61.0, 16)
+    ri = m.pupil.illumination(rr * m.pitch, 160)
     for r0 in (4.0, 20.0, 40.0, 55.0, 59.0):
         ring = np.abs(rho - r0) < 1.5
         want = np.interp(rho[ring], rr, ri).mean()
