@@ -12,7 +12,7 @@ def add_arguments(p):
     p.add_argument("lens", help="lens file, OCamCalib calib_results.txt, or built-in name (name@scale)")
     p.add_argument("--out", help="write the lens here (.toml, or .txt for OCamCalib; ocam only)")
     p.add_argument("--scale", type=float, help="scale the lens to a sensor this many times the size")
-    p.add_argument("--plot-dir", help="traced lenses: write <name>_facts.png (image height, pupil, caustic) here")
+    p.add_argument("--plot-dir", help="traced lenses: write <name>_facts.png (image height, pupil, caustic) and <name>_illumination.csv/.png (relative illumination, issue 17) here")
 
 
 def run(args):
@@ -32,8 +32,12 @@ def run(args):
         from harness import traced_report
 
         print(traced_report.facts_text(m))
+        if m.samples_aperture or args.plot_dir:
+            print(traced_report.apertures_text(m))
         if args.plot_dir:
             print(f"wrote {traced_report.plot_facts(m, Path(args.plot_dir) / f'{m.name or m.prescription.name}_facts.png')}")
+            for f in traced_report.write_illumination(m, args.plot_dir):
+                print(f"wrote {f}")
     if args.out:
         lm.save(m, args.out)
         print(f"wrote {args.out}")

@@ -98,3 +98,81 @@ def plot_facts(m, path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# --- the aperture: clear apertures and relative illumination (issue 17) ------------------------
+
+RI_FIELDS_DEG = (0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 110)
+
+
+def _aperture_lens(m):
+    """m itself when it samples the aperture, else the same lens file with sampling = "aperture"."""
+    if m.samples_aperture:
+        return m
+    from lens_models.traced import TracedModel
+
+    return TracedModel(m.image_size, m.center, m.max_zenith_deg, m.prescription, m.pitch, m.image_plane_shift_mm,
+                       "aperture", m.f_number, m.focus_mm, m.clip, m.name)
+
+
+def illumination_table(m, fields_deg=RI_FIELDS_DEG):
+    """Relative illumination against field angle: the aperture sampler's expected white-scene value
+    at the film radius of each field's beam, beside the object-space beam integral
+    (lens_models/illumination.py), with the beam's transmitted area."""
+    import pandas as pd
+
+    from lens_models import illumination
+
+    a = _aperture_lens(m)
+    f = [x for x in fields_deg if x <= a.max_zenith_deg]
+    ref, H, area = illumination.relative_illumination(a.pupil.sysm, a.w_of_field, f)
+    got = a.pupil.illumination(H, 160)
+    return pd.DataFrame({"field_deg": f, "film_radius_mm": H, "rho_px": H / a.pitch, "ri_sampler": got,
+                         "ri_forward": ref, "sampler_minus_forward": got - ref, "beam_area_mm2": area})
+
+
+def apertures_text(m) -> str:
+    from lens_models import aperture
+
+    a = _aperture_lens(m)
+    pr = a.prescription
+    clear = aperture.clear_apertures(pr)
+    n = pr.f_number or float("nan")
+    lines = [f"  clear apertures (semi-diameters, mm; rule: lens_models/aperture.py) and the stop at f/{a.f_number or n:g}:",
+             "   row   stored   clear"]
+    for i, (s, c) in enumerate(zip(pr.surfaces, clear), 1):
+        mark = "  (stop, scaled)" if s.kind == "stop" else ("  enlarged" if c > s.semi_diameter else "")
+        val = a.pupil.sysm.surfs[i - 1].sd if s.kind == "stop" else c
+        lines.append(f"  {i:4d}   {s.semi_diameter:6.3f}   {val:6.3f}{mark}")
+    return "\n".join(lines)
+
+
+def write_illumination(m, out_dir) -> list[Path]:
+    """<name>_illumination.csv and .png (relative illumination against field angle) in out_dir."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from common.atomic import atomic_path, atomic_write_text
+
+    t = illumination_table(m)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = m.name or m.prescription.name
+    csv = out / f"{stem}_illumination.csv"
+    atomic_write_text(csv, t.to_csv(index=False, float_format="%.6g"))
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    ax.plot(t["field_deg"], t["ri_forward"], "k-", label="object-space beam integral")
+    ax.plot(t["field_deg"], t["ri_sampler"], "o", color="C1", label="aperture sampler (film side)")
+    a = _aperture_lens(m)
+    ax.set(xlabel="field angle (deg)", ylabel="relative illumination",
+           title=f"{stem}: f/{a.f_number or a.prescription.f_number:g}, clear apertures derived")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    png = out / f"{stem}_illumination.png"
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return [csv, png]
