@@ -63,7 +63,7 @@ def test_model_jacobian_matches_finite_differences():
         pp[:, k] += h
         pm[:, k] -= h
         fd = (S._model(pp, ox, oy, x0, False)[0] - S._model(pm, ox, oy, x0, False)[0]) / (2 * h)
-        assert np.abs(J[..., k] - fd).max() < 1e-6 * max(1.0, np.abs(fd).max()), S.P
+        assert np.abs(J[:, k] - fd).max() < 1e-6 * max(1.0, np.abs(fd).max()), S.P
 
 
 @pytest.mark.parametrize("phi1, phi2, k1, k2", [
@@ -178,3 +178,54 @@ def test_grid_axes_of_a_curved_grid():
     grid2[:, 3:] += [[5.0, 0.0]]                    # a longer step after corner 2
     e2 = S.grid_axes(grid2)[0]
     assert abs(np.linalg.norm(e2[1, 2]) - np.linalg.norm(grid2[1, 2] - grid2[1, 1])) < 1e-9
+
+
+def _random_junctions(rng, n):
+    """n noisy blurred curved junctions (random angles >= 30 deg apart, curvatures, sub-pixel
+    corners), with their truth, square vectors and a start 0.3-0.6 px off."""
+    cases = []
+    for _ in range(n):
+        phi1 = rng.uniform(0, np.pi)
+        phi2 = phi1 + rng.uniform(np.radians(30), np.radians(150))
+        k1, k2 = rng.uniform(-0.012, 0.012, 2)
+        c = 20 + rng.uniform(-0.5, 0.5, 2)
+        img = ndimage.gaussian_filter(draw_junction(c, phi1, phi2, k1, k2), rng.uniform(0.4, 1.0))
+        img = img + rng.normal(0, 0.01, img.shape)
+        off = rng.uniform(0.3, 0.6) * np.array([np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a)])
+        cases.append((img, c, axes_for(phi1, phi2, rng.uniform(16, 26)), c + off))
+    return cases
+
+
+def test_a_corner_fit_does_not_depend_on_the_corners_batched_with_it():
+    """The batched fit (all corners of an image in one Levenberg-Marquardt run) gives each corner
+    what it gets fitted alone: random junctions side by side in one image, fitted together and one
+    by one, agree to 1e-9 px, ok flags and sigma_px alike."""
+    rng = np.random.default_rng(11)
+    cases = _random_junctions(rng, 6)
+    img = np.concatenate([c[0] for c in cases], axis=1)          # six 41 px tiles side by side
+    shift = np.array([[41.0 * k, 0.0] for k in range(6)])
+    start = np.array([c[3] for c in cases]) + shift
+    e_i = np.concatenate([c[2][0] for c in cases])
+    e_j = np.concatenate([c[2][1] for c in cases])
+    together = S.refine_edge_model(img, start, e_i, e_j)
+    for k in range(6):
+        alone = S.refine_edge_model(img, start[k:k + 1], e_i[k:k + 1], e_j[k:k + 1])
+        assert alone[2][0] == together[2][k]
+        assert np.abs(alone[0][0] - together[0][k]).max() < 1e-9
+        assert abs(alone[1][0] - together[1][k]) < 1e-9 * together[1][k]
+
+
+def test_a_fit_started_from_its_own_answer_stays_there():
+    """The later passes of refine_edge_model start from the previous pass's fit (warm start): on the
+    same window, a fit started from a converged fit's parameters stays within 2e-5 px of it (the
+    solver's step tolerance is 1e-5 px) of the cold fit from the grid's guess 0.3-0.6 px away, in
+    fewer iterations: the warm start changes the cost, not the answer."""
+    rng = np.random.default_rng(12)
+    for img, c, (e_i, e_j), start in _random_junctions(rng, 5):
+        args = (e_i, e_j, np.zeros(1), np.zeros(1), np.array([20.0]), np.array([0.75]), None)
+        cold = S._fit(img, start[None], *args)
+        assert cold[2][0]
+        warm = S._fit(img, start[None], *args, start=cold[4])
+        assert warm[2][0]
+        assert np.linalg.norm(warm[0][0] - cold[0][0]) < 2e-5
+        assert warm[3]["iterations"][0] < cold[3]["iterations"][0]

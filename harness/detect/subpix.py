@@ -25,10 +25,14 @@ no local scale: only the lines. The fit uses the pixels whose board coordinates 
 local grid: one square along each board axis) lie within WINDOW_SQUARES of the corner, so
 no other line of the board enters it (a window kept EDGE_MARGIN edge widths from the next lines),
 capped at MAX_RADIUS px, and centred on the fitted corner (refitted until it moves less than
-RECENTRE_PX: a window centred elsewhere would weigh the two sides of the corner unequally).
+RECENTRE_PX: a window centred elsewhere would weigh the two sides of the corner unequally; each
+refit starts from the previous fit's lines, edge width and bloom, so it takes 1-2 steps instead of
+6: the same answer to the solver's 1e-5 px tolerance at a third of the cost).
 
 All corners are solved together by a batched Levenberg-Marquardt on the 12 parameters (analytic
-Jacobian, checked against finite differences in tests/test_detect.py). The corner's standard
+Jacobian, checked against finite differences in tests/test_subpix.py), each corner independently of
+the others in its batch (a test); the Jacobian and the normal equations are formed only at
+accepted steps, from the terms the trial's model values computed. The corner's standard
 deviation comes from the fit: the sandwich H^-1 (sum_m r_m^2 J_m^T J_m) H^-1, H = J^T J, since
 the noise of a render sits on the edge pixels only.
 A fit that fails (singular, not converged, edge width or contrast implausible, moved away from
@@ -102,8 +106,8 @@ def _chunks(order, radius, size):
 
 
 def _gram(A, B):
-    """(n, p, q) = A^T B per corner for A (n, M, p), B (n, M, q): batched BLAS, not einsum."""
-    return A.transpose(0, 2, 1) @ B
+    """(n, p, q) = A B^T per corner for A (n, p, M), B (n, q, M) (rows of pixels): batched BLAS, not einsum."""
+    return A @ B.transpose(0, 2, 1)
 
 
 def _cell_height(e_i, e_j):
@@ -113,8 +117,9 @@ def _cell_height(e_i, e_j):
     return det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
 
 
-def _model(p, ox, oy, x0, with_jac):
-    """Model values (n, M) at pixel offsets (ox, oy) (n, M) from x0 (n, 2); Jacobian (n, M, P).
+def _values(p, ox, oy, x0):
+    """Model values (n, M) at pixel offsets (ox, oy) (n, M) from x0 (n, 2), and the per-pixel terms
+    the Jacobian reuses (_jacobian): the two edges' terms, B, contrast and edge width.
 
     B = Phi(p1) Phi(q2) + Phi(q1) Phi(p2), p_k = (d_k - delta) / sigma, q_k = (-d_k - delta) / sigma:
     the indicator of one pair of opposite quadrants, each shrunk by delta along both edge normals
@@ -130,31 +135,59 @@ def _model(p, ox, oy, x0, with_jac):
         rr = a_ ** 2 + b_ ** 2
         d = a_ + 0.5 * kap * rr                  # = 0 on the circle through c with normal n, curvature kap
         pp, qq = (d - dl) / sig, (-d - dl) / sig
-        parts.append((cs, sn, a_, b_, rr, d, kap, pp, qq, ndtr(pp), ndtr(qq)))
-    (*_u1, p1, q1, P1, Q1), (*_u2, p2, q2, P2, Q2) = parts
+        parts.append((cs, sn, b_, rr, kap, pp, qq, ndtr(pp), ndtr(qq)))
+    (*_u1, P1, Q1), (*_u2, P2, Q2) = parts
     B = P1 * Q2 + Q1 * P2
     amp = p[:, 10:11]
     f = p[:, 7:8] + p[:, 8:9] * ox + p[:, 9:10] * oy + amp * B
-    if not with_jac:
-        return f, None
-    g1p, g1q, g2p, g2q = (np.exp(-0.5 * x ** 2) * _INV_SQRT2PI for x in (p1, q1, p2, q2))
-    dB_dd = [(g1p * Q2 - g1q * P2) / sig, (-P1 * g2q + Q1 * g2p) / sig]
-    J = np.empty(f.shape + (P,))
-    J[..., 0] = 0.0
-    J[..., 1] = 0.0
-    for k, (cs, sn, a_, b_, rr, d, kap, *_rest) in enumerate(parts):
-        w = amp * dB_dd[k]                       # dI/dd_k
-        J[..., 0] += w * -(cs + kap * rx)        # dd/dc = -(n + kappa r)
-        J[..., 1] += w * -(sn + kap * ry)
-        J[..., 2 + 2 * k] = w * b_               # dd/dphi = t . r (|r| does not turn)
-        J[..., 3 + 2 * k] = w * 0.5 * rr
-    J[..., 6] = -amp * (g1p * p1 * Q2 + P1 * g2q * q2 + g1q * q1 * P2 + Q1 * g2p * p2) / sig
-    J[..., 7] = 1.0
-    J[..., 8] = ox
-    J[..., 9] = oy
-    J[..., 10] = B
-    J[..., 11] = -amp * (g1p * Q2 + P1 * g2q + g1q * P2 + Q1 * g2p) / sig
-    return f, J
+    return f, (rx, ry, parts, B, amp, sig, ox, oy)
+
+
+def _take(terms, rows):
+    """The terms of _values at the corners `rows` (a per-corner (n, 1) or per-pixel (n, M) array each)."""
+    if rows is None:
+        return terms
+    rx, ry, parts, B, amp, sig, ox, oy = terms
+    return (rx[rows], ry[rows], [tuple(a[rows] for a in part) for part in parts], B[rows], amp[rows], sig[rows],
+            ox[rows], oy[rows])
+
+
+def _jacobian(terms, w=None):
+    """(n, P, M) Jacobian of the model from the terms of _values (one contiguous row of pixels per
+    parameter), each pixel's column multiplied by its weight w (n, M) where given (the fit's 0/1
+    window mask: the rows are then those of the weighted problem)."""
+    rx, ry, parts, B, amp, sig, ox, oy = terms
+    (cs1, sn1, b1, rr1, k1, p1, q1, P1, Q1), (cs2, sn2, b2, rr2, k2, p2, q2, P2, Q2) = parts
+    # Gaussian densities, with amp / sigma and the weight folded in once: every geometric row has them
+    scale = (amp / sig) * _INV_SQRT2PI
+    if w is not None:
+        scale = scale * w
+    g1p, g1q, g2p, g2q = (np.exp(-0.5 * x ** 2) * scale for x in (p1, q1, p2, q2))
+    n, m = B.shape
+    J = np.empty((n, P, m))
+    w1 = g1p * Q2 - g1q * P2                     # dI/dd_1 (x weight)
+    w2 = -P1 * g2q + Q1 * g2p                    # dI/dd_2
+    J[:, 0] = -(w1 * (cs1 + k1 * rx) + w2 * (cs2 + k2 * rx))   # dd/dc = -(n + kappa r)
+    J[:, 1] = -(w1 * (sn1 + k1 * ry) + w2 * (sn2 + k2 * ry))
+    J[:, 2] = w1 * b1                            # dd/dphi = t . r (|r| does not turn)
+    J[:, 3] = w1 * (0.5 * rr1)
+    J[:, 4] = w2 * b2
+    J[:, 5] = w2 * (0.5 * rr2)
+    J[:, 6] = -(g1p * p1 * Q2 + P1 * g2q * q2 + g1q * q1 * P2 + Q1 * g2p * p2)
+    J[:, 11] = -(g1p * Q2 + P1 * g2q + g1q * P2 + Q1 * g2p)
+    if w is None:
+        J[:, 7] = 1.0
+        J[:, 8], J[:, 9], J[:, 10] = ox, oy, B
+    else:
+        J[:, 7] = w
+        J[:, 8], J[:, 9], J[:, 10] = ox * w, oy * w, B * w
+    return J
+
+
+def _model(p, ox, oy, x0, with_jac, w=None):
+    """Model values (n, M) and, with_jac, the Jacobian (n, P, M) of _jacobian (weighted by w where given)."""
+    f, terms = _values(p, ox, oy, x0)
+    return f, (_jacobian(terms, w) if with_jac else None)
 
 
 def _patches(img, c0, e_i, e_j, radius, ws, valid=None):
@@ -219,13 +252,15 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     height = _cell_height(e_i, e_j)
     todo = idx
     centre = uv.copy()
+    start = np.full((n, P), np.nan)        # a corner fitted in the previous pass starts from that fit
     for _pass in range(MAX_PASSES):
         ext = ws * (np.abs(e_i) + np.abs(e_j)).max(1)
         radius = np.clip(np.ceil(ext), MIN_RADIUS, MAX_RADIUS)
         order = todo[np.argsort(radius[todo], kind="stable")]
         for sel in _chunks(order, radius, chunk):
-            res = _fit(img, centre[sel], e_i[sel], e_j[sel], kappa_i[sel], kappa_j[sel], radius[sel], ws[sel], valid)
-            out[sel], sigma[sel], ok[sel] = res[0], res[1], res[2]
+            res = _fit(img, centre[sel], e_i[sel], e_j[sel], kappa_i[sel], kappa_j[sel], radius[sel], ws[sel], valid,
+                       start[sel])
+            out[sel], sigma[sel], ok[sel], start[sel] = res[0], res[1], res[2], res[4]
             for k, v in res[3].items():
                 info[k][sel] = v
             info["radius"][sel] = radius[sel]
@@ -247,12 +282,18 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     return out, sigma, ok, info
 
 
-def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
+def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid, start=None):
+    """Batched Levenberg-Marquardt of the corners of one chunk. The weighted Jacobian (n, P, M) and
+    its normal equations are computed once per accepted step: a rejected trial costs only the
+    model's values, and a corner's H and gradient stay as they were until its step is accepted.
+    start: optional (n, P) parameters of an earlier fit of each corner (NaN rows: none), whose
+    geometry (corner, lines, edge width, bloom) the fit starts from instead of the grid's, the window
+    being centred on that corner (the linear terms are solved again for the new window).
+    Returns (uv, sigma_px, ok, info, parameters: NaN rows where not ok)."""
     n = len(c0)
-    ox, oy, x0, vals, mask = _patches(img, c0, e_i, e_j, radius, ws, valid)
-    w = mask
-    npix = (mask > 0).sum(1).astype(np.float64)
-    wsum = mask.sum(1)
+    ox, oy, x0, vals, w = _patches(img, c0, e_i, e_j, radius, ws, valid)
+    npix = (w > 0).sum(1).astype(np.float64)
+    wsum = w.sum(1)
     # the line along e_i is the edge whose normal is perpendicular to e_i
     phi_i = np.arctan2(e_i[:, 0], -e_i[:, 1])                     # n = perp(e_i) = (-e_iy, e_ix)
     phi_j = np.arctan2(e_j[:, 0], -e_j[:, 1])
@@ -260,62 +301,69 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     p[:, 0:2] = c0
     p[:, 2], p[:, 3], p[:, 4], p[:, 5] = phi_i, k_i, phi_j, k_j
     p[:, 6] = 0.7
-    # linear parameters (m, g, a) by least squares for the starting geometry
-    _, J = _model(p, ox, oy, x0, True)
-    L = J[..., 7:11] * w[..., None]
-    AtA = _gram(L, J[..., 7:11]) + 1e-9 * np.eye(4)
-    Atb = (L.transpose(0, 2, 1) @ vals[..., None])[..., 0]
-    p[:, 7:11] = np.linalg.solve(AtA, Atb[..., None])[..., 0]
+    if start is not None:
+        warm = np.isfinite(start).all(1)
+        geo = [0, 1, 2, 3, 4, 5, 6, 11]
+        p[np.ix_(warm, geo)] = start[np.ix_(warm, geo)]
+    # linear parameters (m, g, a) by least squares for the starting geometry (rows 1, ox, oy, B)
+    _, J = _model(p, ox, oy, x0, True, w)
+    L = J[:, 7:11]
+    p[:, 7:11] = np.linalg.solve(_gram(L, L) + 1e-9 * np.eye(4), L @ vals[..., None])[..., 0]
     lam = np.full(n, 1e-3)
-    f, J = _model(p, ox, oy, x0, True)
+    f, J = _model(p, ox, oy, x0, True, w)
     r = (vals - f) * w
     cost = (r ** 2).sum(1)
+    H, gr = _gram(J, J), (J @ r[..., None])[..., 0]
     done = npix < P + 4
     it = np.zeros(n)
+    eye = np.eye(P)
     for _ in range(MAX_ITER):
-        act = ~done
-        if not act.any():
+        ai = np.nonzero(~done)[0]
+        if not len(ai):
             break
-        Ja = J[act] * w[act][..., None]
-        H = _gram(Ja, Ja)
-        gr = (Ja.transpose(0, 2, 1) @ r[act][..., None])[..., 0]
-        dg = np.diagonal(H, axis1=1, axis2=2)
-        Hd = H + (lam[act][:, None] * np.maximum(dg, 1e-12))[:, :, None] * np.eye(P)
+        every = len(ai) == n
+        sub = (lambda a: a) if every else (lambda a: a[ai])  # noqa: E731
+        Ha, ga = sub(H), sub(gr)
+        dg = np.diagonal(Ha, axis1=1, axis2=2)
+        Hd = Ha + (lam[ai][:, None] * np.maximum(dg, 1e-12))[:, :, None] * eye
         try:
-            step = np.linalg.solve(Hd, gr[..., None])[..., 0]
+            step = np.linalg.solve(Hd, ga[..., None])[..., 0]
         except np.linalg.LinAlgError:
-            step = np.stack([np.linalg.lstsq(h, g, rcond=None)[0] for h, g in zip(Hd, gr)])
-        pn = p[act] + step
+            step = np.stack([np.linalg.lstsq(h, g, rcond=None)[0] for h, g in zip(Hd, ga)])
+        pn = p[ai] + step
         pn[:, 6] = np.abs(pn[:, 6])
-        fn, Jn = _model(pn, ox[act], oy[act], x0[act], True)
-        rn = (vals[act] - fn) * w[act]
+        oxa, oya, x0a, wa, va = sub(ox), sub(oy), sub(x0), sub(w), sub(vals)
+        fn, terms = _values(pn, oxa, oya, x0a)
+        rn = (va - fn) * wa
         cn = (rn ** 2).sum(1)
-        better = cn < cost[act]
-        ai = np.nonzero(act)[0]
+        better = cn < cost[ai]
         acc = ai[better]
-        p[acc], J[acc], r[acc] = pn[better], Jn[better], rn[better]
+        if len(acc):
+            b = None if better.all() else np.nonzero(better)[0]
+            Jn = _jacobian(_take(terms, b), wa if b is None else wa[b])
+            b = slice(None) if b is None else b
+            p[acc], r[acc] = pn[b], rn[b]
+            J[acc], H[acc], gr[acc] = Jn, _gram(Jn, Jn), (Jn @ rn[b][..., None])[..., 0]
         small = np.abs(step[:, :2]).max(1) < 1e-5
-        rel = (cost[act] - cn) <= 1e-10 * np.maximum(cost[act], 1e-30)
+        rel = (cost[ai] - cn) <= 1e-10 * np.maximum(cost[ai], 1e-30)
         cost[acc] = cn[better]
         lam[acc] /= 3.0
         lam[ai[~better]] *= 4.0
-        it[act] += 1
+        it[ai] += 1
         done[ai[(better & (small | rel)) | (lam[ai] > 1e8)]] = True
     # covariance of the corner: the sandwich H^-1 (sum r^2 J^T J) H^-1 with each pixel's own squared
     # residual, since the noise sits on the edge pixels (inside a square a render is exact) and a
     # single residual variance over the window would understate it where the information comes from
-    Jw = J * w[..., None]
-    H = _gram(Jw, Jw)
     dof = np.maximum(npix - P, 1)
     s2 = cost / np.maximum(wsum * dof / np.maximum(npix, 1), 1e-9)   # weighted residual variance
-    Jr = Jw * r[..., None]
-    B = _gram(Jr, Jr) * (npix / dof)[:, None, None]
+    Jr = J * r[:, None, :]
+    Bm = _gram(Jr, Jr) * (npix / dof)[:, None, None]
     det = np.linalg.det(H)
     good = np.isfinite(det) & (np.abs(det) > 0)
     cov = np.full((n, P, P), np.nan)
     if good.any():
         Hi = np.linalg.pinv(H[good])
-        cov[good] = Hi @ B[good] @ Hi
+        cov[good] = Hi @ Bm[good] @ Hi
     with np.errstate(invalid="ignore"):          # a negative variance (rank-deficient fit) gives NaN: not ok
         sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
     moved = np.linalg.norm(p[:, :2] - c0, axis=1)
@@ -327,4 +375,4 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     uv = np.where(ok[:, None], p[:, :2], c0)
     info = dict(edge_sigma=p[:, 6], contrast=contrast, bloom=p[:, 11], pixels=npix, iterations=it,
                 rms=np.sqrt(cost / np.maximum(wsum, 1e-9)))
-    return uv, np.where(ok, sd, np.nan), ok, info
+    return uv, np.where(ok, sd, np.nan), ok, info, np.where(ok[:, None], p, np.nan)
