@@ -89,7 +89,9 @@ def bench_unproject(models, n, reps):
     return rows
 
 
-def bench_render(models, spp, reps):
+def bench_render(models, spp, reps, base="ame"):
+    """Seconds per image of each model's sensor on the same board and pose (the pancam_60 board at
+    its pose nearest the axis, poses drawn with models[base]); ratio to the first model."""
     from common.rotations import rodrigues_to_matrix
     from harness import render as hr
     from scenes.poses import generate_poses
@@ -98,8 +100,7 @@ def bench_render(models, spp, reps):
     sd = load_scene(PANCAM_60).to_dict()
     sd["render"]["spp"] = spp
     sc = load_scene(sd)
-    ame = models["ame"]
-    poses = generate_poses(sc, ame)
+    poses = generate_poses(sc, models[base])
     R_all = rodrigues_to_matrix(poses[["rx", "ry", "rz"]].to_numpy())
     t_all = poses[["tx", "ty", "tz"]].to_numpy()
     c = np.einsum("nij,j->ni", R_all, sc.board.centre) + t_all
@@ -120,7 +121,7 @@ def bench_render(models, spp, reps):
     rows = [{"lens": name, "render_s": statistics.median(v), "first_render_s": warm[name]} for name, v in ts.items()]
     for r in rows:
         r["ratio"] = r["render_s"] / rows[0]["render_s"]
-    return rows, rend["ame"].mi.variant()
+    return rows, rend[base].mi.variant()
 
 
 def markdown(un, rd, size, spp, variant, n) -> str:
