@@ -29,12 +29,14 @@ from .profile_calib import profile_ame, tables
 
 
 def _best_time(fn, repeat):
-    best, out = np.inf, None
+    """((best wall s, best CPU s), last result): CPU seconds of this process (every thread: cv2's
+    too) are the steadier figure on a shared machine."""
+    wall, cpu, out = np.inf, np.inf, None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
+        wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
+    return (wall, cpu), out
 
 
 def cv2_fisheye(corners, image_size, f_guess):
@@ -94,13 +96,17 @@ def run_bench(poses=60, repeat=3, scale=1.0, seed=1, noise=0.1, limits=(85.0, 75
 
 
 def table(rows) -> str:
-    """Markdown; ratios against cv2.fisheye.calibrate on the same corners (ocam, ame: its first run that worked)."""
-    out = ["| fit | corners | n | seconds | x cv2.fisheye | rms per point (px) |", "|---|---|---:|---:|---:|---:|"]
+    """Markdown; ratios against cv2.fisheye.calibrate on the same corners (ocam, ame: its first run that
+    worked), in wall and in CPU seconds."""
+    out = ["| fit | corners | n | wall s | x cv2.fisheye | CPU s | x cv2.fisheye (CPU) | rms per point (px) |",
+           "|---|---|---:|---:|---:|---:|---:|---:|"]
     for name, sel, n, t, rms, ref in rows:
-        ts = f"{t:.3f}" if t is not None else "-"
-        ratio = f"{t / ref:.2f}" if (t is not None and ref) else "-"
+        cells = []
+        for i in (0, 1):
+            cells.append(f"{t[i]:.3f}" if t is not None else "-")
+            cells.append(f"{t[i] / ref[i]:.2f}" if (t is not None and ref) else "-")
         rs = f"{rms:.4f}" if isinstance(rms, float) else str(rms)
-        out.append(f"| {name} | {sel} | {n} | {ts} | {ratio} | {rs} |")
+        out.append(f"| {name} | {sel} | {n} | {' | '.join(cells)} | {rs} |")
     return "\n".join(out)
 
 
@@ -121,7 +127,7 @@ def main(argv=None) -> int:
     rows, r_am = run_bench(a.poses, a.repeat, a.scale, a.seed)
     print(table(rows))
     print(f"\nAME: rho_s = {r_am.fit['rho_s']:.1f} px, {r_am.fit['verdict']}")
-    print("targets: kb and ocam <= 1.00 x cv2.fisheye, full AME <= 10 x (best of "
+    print("targets: kb and ocam <= 1.00 x cv2.fisheye, full AME <= 3 x (issue 19; best of "
           f"{a.repeat} runs for the first three rows, one run for AME)")
     return 0
 

@@ -17,6 +17,8 @@ import calib
 import calib.fit.ame as ame
 import calib.fit.ame_search as ame_search
 import calib.fit.ocam as ocam
+from calib import geometry, init_central, solver
+from lens_models.radial import RadialModel
 
 # (label, module, attribute): nested stages are listed inside their parents and subtracted
 STAGES = [
@@ -29,18 +31,17 @@ STAGES = [
     ("final joint + nested fit", ame_search.AmeSearch, "refine"),
 ]
 
-# hot-spot groups: cProfile entries (file suffix, function) -> group
-HOT = {
-    ("radial.py", "_solve_rho"): "project: root solve (fast path)",
-    ("radial.py", "_solve_rho_guarded"): "project: root solve (guarded path, near a moving pupil)",
-    ("radial.py", "_bracket_near"): "project: root solve (guarded path, near a moving pupil)",
-    ("radial.py", "_jacobians"): "project: analytic Jacobian",
-    ("radial.py", "_finish"): "model construction (zenith scan, tables)",
-    ("solver.py", "normal"): "normal equations",
-    ("solver.py", "_schur"): "damped solve (Schur complement)",
-    ("geometry.py", "transform"): "pose transform and its Jacobian",
-    ("init_central.py", "linear_init"): "central linear init",
-}
+# hot spots: cumulative CPU time of these functions, less that of the second one where given
+HOT = [
+    ("project: root solve, fast path", RadialModel._solve_rho, RadialModel._solve_rho_guarded),
+    ("project: root solve, guarded path (points near a moving pupil's caustic)", RadialModel._solve_rho_guarded),
+    ("project: analytic Jacobian", RadialModel._jacobians),
+    ("model construction (zenith scan, tables)", RadialModel._finish),
+    ("pose transform and its Jacobian", geometry.transform),
+    ("normal equations", solver._Normal.__init__),
+    ("damped solve (Schur complement)", solver._Normal.solve),
+    ("central linear init (centre search)", init_central.search_center),
+]
 
 
 @contextlib.contextmanager
@@ -68,28 +69,32 @@ def _timed(record):
 
 
 def profile_ame(corners, image_size):
-    """(stage rows [(label, wall, cpu)], hot rows [(group, own cpu seconds)], total (wall, cpu), result)."""
+    """(stage rows [(label, wall, cpu)], hot rows [(group, cpu seconds)], total (wall, cpu), result).
+
+    Two runs: the stage table from one without the profiler (its overhead would skew it), the
+    hot spots from a second one under cProfile with a CPU clock."""
     record = {}
-    prof = cProfile.Profile()
     with _timed(record):
         w0, c0 = time.perf_counter(), time.process_time()
-        prof.enable()
         res = calib.calibrate(corners, "ame", image_size)
-        prof.disable()
         total = (time.perf_counter() - w0, time.process_time() - c0)
     rows = [(label, *record.get(label, (0.0, 0.0))) for label, _, _ in STAGES]
     top = [r for r in rows if not r[0].startswith("  ")]
     rest = (total[0] - sum(r[1] for r in top), total[1] - sum(r[2] for r in top))
     rows.append(("the rest (result tables, covariance, nested test)", *rest))
+    prof = cProfile.Profile(time.process_time)
+    prof.enable()
+    calib.calibrate(corners, "ame", image_size)
+    prof.disable()
     stats = pstats.Stats(prof).stats
-    hot = {}
-    for (path, _, func), (_, _, own, _, _) in stats.items():
-        group = next((g for (f, fn), g in HOT.items() if path.endswith(f) and func == fn), None)
-        if group:
-            hot[group] = hot.get(group, 0.0) + own
-    profiled = sum(v[2] for v in stats.values())
-    hot_rows = sorted(hot.items(), key=lambda kv: -kv[1])
-    hot_rows.append(("everything else", profiled - sum(hot.values())))
+
+    def cum(fn):
+        c = fn.__code__
+        return stats.get((c.co_filename, c.co_firstlineno, c.co_name), (0, 0, 0, 0.0))[3]
+
+    hot_rows = [(h[0], cum(h[1]) - (cum(h[2]) if len(h) > 2 else 0.0)) for h in HOT]
+    profiled = cum(calib.calibrate)
+    hot_rows.append(("everything else", profiled - sum(v for _, v in hot_rows)))
     return rows, hot_rows, total, res
 
 
@@ -99,6 +104,6 @@ def tables(rows, hot_rows, total) -> str:
         out.append(f"| {label.replace('  ', '- ')} | {w:.2f} | {c:.2f} | {c / total[1]:.0%} |")
     out.append(f"| total | {total[0]:.2f} | {total[1]:.2f} | 100% |")
     prof_total = sum(v for _, v in hot_rows)
-    out += ["", "| hot spot (cProfile own time) | s | share |", "|---|---:|---:|"]
+    out += ["", "| hot spot (cProfile, cumulative CPU time) | CPU s | share |", "|---|---:|---:|"]
     out += [f"| {g} | {v:.2f} | {v / prof_total:.0%} |" for g, v in hot_rows]
     return "\n".join(out)

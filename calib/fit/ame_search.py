@@ -10,6 +10,13 @@ from ..checks import CalibError
 from ..problem import BundleProblem
 from .stages import STAGE_FTOL, WORK_ZENITH, run_stage
 
+# The scan's joint fits only rank rho_s values (grid cells, then Brent inside the best one) and
+# warm-start the final fit, which runs to the solver's full tolerance with rho_s free: they stop
+# when a step lowers the cost by less than this fraction, i.e. by less than SCAN_FTOL x (m - p)
+# in chi^2 units (0.006 on 6,000 residuals), far below the chi^2 differences between grid cells
+# (issue 19: run to 1e-12 they took 17-25 iterations each, most of the pipeline's time).
+SCAN_FTOL = STAGE_FTOL
+
 
 class AmeSearch:
     """Joint AME fits at given rho_s, warm-started from the nearest fit already made.
@@ -84,7 +91,7 @@ class AmeSearch:
         for k in range(o.alternations):
             x = run_stage(prob, x, self.free() & False, True, o, st, f"ame extrinsics {k + 1}", lo, hi, **tol).x
             x = run_stage(prob, x, self.free(), False, o, st, f"ame intrinsics {k + 1}", lo, hi, **tol).x
-        res = run_stage(prob, x, self.free(), True, o, st, "ame joint", lo, hi)
+        res = run_stage(prob, x, self.free(), True, o, st, "ame joint", lo, hi, ftol=SCAN_FTOL)
         self.cache[float(rho_s)] = (res, prob, lo, hi)
         return res
 
@@ -102,12 +109,12 @@ class AmeSearch:
                        lo, hi, max_iter=self.opts.search_iter, ftol=STAGE_FTOL)
         x1 = r0.x if np.isfinite(r0.cost) else np.clip(x0, lo, hi)
         res = run_stage(prob, x1, self.free(), True, self.opts, self.stages, label + ": joint", lo, hi,
-                        max_iter=self.opts.search_iter)
+                        max_iter=self.opts.search_iter, ftol=SCAN_FTOL)
         if not np.isfinite(res.cost) and self.x_central is not None:
             # the neighbour's solution leaves a corner outside this rho_s's valid range: restart
             res = run_stage(prob, np.clip(self.x_central, lo, hi), self.free(), True, self.opts, self.stages,
                             f"ame{'' if self.pupil else ' no-pupil'} joint at rho_s {rho_s:.4f} from the central fit",
-                            lo, hi, max_iter=self.opts.search_iter)
+                            lo, hi, max_iter=self.opts.search_iter, ftol=SCAN_FTOL)
         self.cache[rho_s] = (res, prob, lo, hi)
         return res
 
