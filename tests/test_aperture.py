@@ -167,3 +167,28 @@ def test_white_scene_render_gives_the_illumination_and_is_deterministic(presc):
         err = img[ring].std() / np.sqrt(ring.sum())
         assert abs(img[ring].mean() - want) < 4 * err + 1e-4, (r0, img[ring].mean(), want, err)
     assert np.all(img[rho > m.rho_max + 0.75] == 0) and img[rho < 60].min() > 0
+
+
+def test_closing_the_stop_converges_to_the_chief_ray(presc, rng):
+    """Ray level: the weighted mean direction of a film point's aperture rays against its chief ray
+    (unproject, the truth), in pixels (angle / IFOV): within 0.01 px at f/32, and the f/2.8 bundle's
+    offset (the aperture bias issue 17 studies) several times larger. The render
+    check (seeded corners of f/32 renders against the chief render) is in benchmarks/bench_aperture.py."""
+    a, b = np.meshgrid((np.arange(32) + 0.5) / 32, (np.arange(32) + 0.5) / 32, indexing="ij")
+    a, b = a.ravel(), b.ravel()
+    off = {}
+    for n in (2.8, 32.0):
+        m = TracedModel((256, 256), None, 110.0, presc, H110 / 124.0, sampling="aperture", f_number=n)
+        rho = m.rho_max * np.sqrt(np.random.default_rng(3).uniform(0.0, 0.97 ** 2, 16))
+        phi = np.random.default_rng(4).uniform(0, 2 * np.pi, rho.size)
+        q = m.center + np.stack([rho * np.cos(phi), rho * np.sin(phi)], -1)
+        u, v = np.repeat(q[:, 0], a.size), np.repeat(q[:, 1], a.size)
+        _, _, _, dx, dy, dz, w = m.aperture_rays(u, v, np.tile(a, rho.size), np.tile(b, rho.size))
+        d = (np.stack([dx, dy, dz], -1) * w[:, None]).reshape(rho.size, a.size, 3).sum(1)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        chief = m.unproject(q).direction
+        ang = np.degrees(np.arccos(np.clip(np.sum(d * chief, -1), -1, 1)))
+        off[n] = ang / m.ifov(rho)
+    print("bundle mean direction minus chief ray, px (max):", {n: round(float(o.max()), 5) for n, o in off.items()})
+    assert off[32.0].max() < 0.01
+    assert off[2.8].max() > 3 * off[32.0].max()
