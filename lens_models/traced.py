@@ -20,6 +20,11 @@ to object space; project solves for the w whose object-space ray passes through 
   about 1e-3 per step for tolerance-sized errors), checked at the end. The ray's origin is the
   point of its object-space line nearest to the nominal pupil point (0, 0, z_o(rho)).
 
+Rendering through the aperture (sampling = "aperture", issue 17): the sensor asks aperture_rays
+instead of unproject_components; pupil (aperture.PupilSampler, built on first use) samples the
+exit pupil of the lens clipped by its derived clear apertures, the stop scaled to f_number, the
+image plane of focus_mm. unproject and project stay the chief ray's whatever the sampling.
+
 Elsewhere: the lens file's [traced] table in traced_file.py; the optional render table of a
 decentred lens in traced_render_table.py; the design's physical facts in traced_facts.py.
 """
