@@ -53,12 +53,14 @@ def case_row(case) -> dict:
 
 
 def checks_text(c: dict) -> str:
-    return (f"Whole boards to {DR.RATE_TO_DEG:.0f} deg: {c['whole_rate_pooled']:.1%} of visible corners found, lowest bin "
-            f"{c['whole_rate_min_bin']} deg at {c['whole_rate_min']:.1%} (target >= {DR.MIN_RATE:.0%} in every bin: "
-            f"{'holds' if c['rate_ok'] else 'not met'}). Wrong ids: {c['wrong_ids']} (target 0: "
+    return (f"Whole boards to {DR.RATE_TO_DEG:.0f} deg: {c['whole_rate_pooled']:.1%} of visible corners found (target "
+            f">= {DR.MIN_RATE:.0%}: {'holds' if c['rate_ok'] else 'not met'}; lowest bin {c['whole_rate_min_bin']} deg at "
+            f"{c['whole_rate_min']:.1%}). Wrong ids: {c['wrong_ids']} (target 0: "
             f"{'holds' if c['ids_ok'] else 'not met'}). RMS / median sigma_px (bins of >= {DR.MIN_RMS_CORNERS} corners): at most {c['rms_over_sigma_max']:.2f} "
             f"({c['rms_over_sigma_bin']} deg; target <= {DR.SIGMA_FACTOR}: {'holds' if c['rms_ok'] else 'not met'}). "
-            f"Boards cut by the rim: {c['cut_rate']:.1%} of their visible corners found.")
+            f"Boards cut by the rim: {c['cut_rate']:.1%} of their visible corners found. All visible corners to "
+            f"{DR.CHARUCO_TO_DEG:.0f} deg: {c['all_rate_to_charuco_deg']:.1%} found (the ChArUco target >= "
+            f"{DR.CHARUCO_MIN_RATE:.0%}: {'holds' if c['charuco_rate_ok'] else 'not met'}).")
 
 
 def main(argv=None) -> int:
