@@ -7,6 +7,59 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HHCAL_SHARED", ROOT.parent / "shared"))
 
+# Under pytest-xdist (`-n 2 --dist loadgroup --no-loadscope-reorder`, README): a test that uses a
+# module-scoped fixture of its file (a render, a detection, a study) runs in one worker with the rest of
+# its file, so that fixture is computed once; every other test is handed out on its own. Files holding
+# minutes of such work go first (measured, README's test profile), so that no worker is left alone on
+# a long file at the end. Only grouping and order change, never a test.
+FIRST = ("test_gates.py", "test_detect.py", "test_cli.py", "test_traced.py", "test_calib_real.py",
+         "test_ablate.py", "test_render.py")
+
+
+def _uses_module_fixture(item) -> bool:
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    return any(fd.scope != "function" and fd.baseid.endswith(".py")      # defined in the test file itself
+               for defs in info.name2fixturedefs.values() for fd in defs)
+
+
+def pytest_collection_modifyitems(config, items):
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    for it in items:
+        if _uses_module_fixture(it):
+            it.add_marker(pytest.mark.xdist_group(Path(str(it.fspath)).name))
+    rank = {name: k for k, name in enumerate(FIRST)}
+    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(FIRST)))   # stable: order in a file kept
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With $HHCAL_TEST_CPU_LOG set: one JSON line per test (setup, call and teardown together) with its
+    wall and CPU seconds, this process's and its finished children's (the suite's profile by file, in
+    CPU seconds that a busy machine does not inflate). Off otherwise."""
+    log = os.environ.get("HHCAL_TEST_CPU_LOG")
+    if not log:
+        return (yield)
+    import json
+    import resource
+    import time
+
+    def cpu():
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
+
+    w0, (c0, k0) = time.perf_counter(), cpu()
+    try:
+        return (yield)
+    finally:
+        c1, k1 = cpu()
+        rec = {"test": item.nodeid, "file": Path(str(item.fspath)).name, "wall": time.perf_counter() - w0,
+               "cpu": c1 - c0, "cpu_children": k1 - k0, "worker": os.environ.get("PYTEST_XDIST_WORKER", "-")}
+        with open(log, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
 
 @pytest.fixture
 def rng():
@@ -18,3 +71,16 @@ def shared():
     if not SHARED.is_dir():
         pytest.fail(f"../shared not found at {SHARED} (set HHCAL_SHARED)")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def render_cache(tmp_path_factory):
+    """This run's content-addressed render cache (harness.render.render_cached): one data set per
+    lens + scene, rendered once and read by every test that asks for it. Under pytest-xdist the
+    workers share it (their base temp folders' common parent is the run's own); a worker asking for a
+    set another is rendering waits for it. A fresh folder per run: a cache never outlives the code
+    that rendered it. Tests must not change a cached set: one that damages files copies it first."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "render-cache"
+    root.mkdir(exist_ok=True)
+    return root
