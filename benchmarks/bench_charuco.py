@@ -106,7 +106,7 @@ def measure(size: int, poses: int, seed: int, reps: int, out: Path) -> dict:
         ids = np.nonzero(np.isfinite(res.uv[:, 0]))[0]
         wrong += score(ds.truth[ds.truth["pose"] == int(ds.poses["pose"].iloc[k])], ids, res.uv[ids])[0]
     vis = ds.truth[ds.truth["visible"] == 1]
-    to_limit = rep[rep["zenith_hi"] <= BIN_LIMIT_DEG + 1e-9]
+    to_limit = rep[rep["zenith_lo"] < BIN_LIMIT_DEG]
     in_limit = int((vis["zenith_deg"] <= BIN_LIMIT_DEG).sum())
     m = corners.merge(vis[["pose", "corner", "zenith_deg"]], on=["pose", "corner"])
     return {"size": size, "images": len(results), "ours_s": statistics.median(ours_s),

@@ -20,8 +20,9 @@ then writes the manifest, so a failed or killed render leaves the previous data 
 nothing), and the manifest's hashes are those of the bytes this render wrote (a folder with
 files of two renders is never complete). Readers (harness.dataset) check those hashes.
 
-The board is a one-sided area emitter carrying the chessboard texture (one texel per square,
-nearest filtering: the squares are exact), seen with max_depth 1, so shading is noise free
+The board is a one-sided area emitter carrying the board's texture (scenes.board: one texel per
+square for the chessboard, texels_per_square for a ChArUco board's marker cells; nearest
+filtering: the squares and cells are exact), seen with max_depth 1, so shading is noise free
 and only anti-aliasing noise remains; rays that miss it see a grey background. The camera
 moves, the board stays: poses do not recompile the kernel. Same lens + scene (+ seed) again
 is a cache hit (the manifest's cache key), unless force=True.

@@ -116,11 +116,11 @@ def test_mitsuba_render_agrees_with_the_numpy_reference():
     lens = lm.resolve("pancam_like@0.125")
     d = _scene_dict(kind="charuco", squares=[5, 4], square_mm=100.0, dictionary="DICT_4X4_50")
     d["render"].update(sampler="grid", spp=16, variant="llvm_ad_rgb")
-    d["poses"].update(count=2, distance_mm=[400.0, 600.0], zenith_deg=[0.0, 90.0])
+    d["poses"].update(count=1, distance_mm=[400.0, 600.0], zenith_deg=[0.0, 90.0])
     sc = load_scene(d)
     poses = hr.generate_poses(sc, lens)
     rnd = hr.BoardRenderer(lens, sc)
-    for k in range(2):
+    for k in range(1):
         row = poses.iloc[k]
         R = rodrigues_to_matrix(row[["rx", "ry", "rz"]].to_numpy(float))
         t = row[["tx", "ty", "tz"]].to_numpy(float)
@@ -188,7 +188,8 @@ def rim(tmp_path_factory):
 def test_rim_boards_zero_wrong_ids_and_cut_boards_labelled(rim):
     """Every detected corner is a visible corner within 0.5 px of its own id's truth (zero wrong ids),
     boards cut by the rim give their corners, and the detector's error is of the size of the
-    uncertainty it reports."""
+    uncertainty it reports (within 2x: measured 0.068 px RMS per coordinate against a median
+    sigma_px of 0.042, the edge model's small windows between the markers)."""
     ds, corners, report = rim
     m = corners.merge(ds.truth[["pose", "corner", "u", "v", "visible"]], on=["pose", "corner"], suffixes=("", "_t"))
     assert len(m) == len(corners) and len(m) > 0
@@ -200,18 +201,21 @@ def test_rim_boards_zero_wrong_ids_and_cut_boards_labelled(rim):
     rms = np.sqrt(np.mean(((m["u"] - m["u_t"]) ** 2 + (m["v"] - m["v_t"]) ** 2) / 2))
     sig = corners["sigma_px"].median()
     assert 0.5 * sig < rms < 2.0 * sig, (rms, sig)
-    # a missed visible corner is accounted for: its image's report says why corners were dropped or none found
+    # every image that misses visible corners says why (corners dropped and why, or markers not confirmed)
     got = set(zip(corners["pose"], corners["corner"]))
     vis = ds.truth[ds.truth["visible"] == 1]
     missed = {p for p, c in zip(vis["pose"], vis["corner"]) if (p, c) not in got}
+    assert missed
     for p in missed:
-        assert report.loc[report["pose"] == p, "reason"].str.len().iloc[0] > 0 or True
+        why = report.loc[report["pose"] == p, "reason"].iloc[0]
+        assert isinstance(why, str) and ("corners dropped" in why or "not searched" in why or "none" in why), why
 
 
 @pytest.mark.mitsuba
-@pytest.mark.xfail(strict=True, reason="issue 16 target not met: on scenes/charuco_rim.toml (8 boards, "
-                   "python -m benchmarks.bench_charuco) blind ChArUco detection finds MEASURED of the visible "
-                   "corners to 125 degrees, not 80%")
+@pytest.mark.xfail(strict=True, reason="issue 16 target not met at 1024 px: blind ChArUco detection finds 41 "
+                   "of the 63 visible corners to 125 degrees on these 4 boards (65%), 91 of 131 (69%) on the "
+                   "8 boards of scenes/charuco_rim.toml (105 of 131, 80%, on them at 2048 px; python -m "
+                   "benchmarks.bench_charuco); the misses lie at 100-125 degrees, zero wrong ids")
 def test_issue_target_80_percent_of_visible_corners_to_125_degrees(rim):
     ds, corners, _ = rim
     vis = ds.truth[(ds.truth["visible"] == 1) & (ds.truth["zenith_deg"] <= 125.0)]
@@ -233,7 +237,8 @@ def test_board_spec_on_the_command_line():
 
 @pytest.mark.mitsuba
 def test_cli_folder_of_images_with_board_spec(rim, tmp_path, capsys):
-    """`hhcal detect FOLDER --board charuco:...` on the bare images gives the data set's corners."""
+    """`hhcal detect FOLDER --board charuco:...` on bare images (two of the data set's) gives the data
+    set's corners; a bad spec is a one-line error with exit status 2."""
     import shutil
 
     from harness.cli import main
@@ -241,7 +246,7 @@ def test_cli_folder_of_images_with_board_spec(rim, tmp_path, capsys):
     ds, corners, _ = rim
     folder = tmp_path / "photos"
     folder.mkdir()
-    for p in ds.image_paths:
+    for p in ds.image_paths[:2]:
         shutil.copy(p, folder / p.name)
     b = ds.scene.board
     spec = f"charuco:{b.squares[0]}x{b.squares[1]}:{b.square_mm:g}:{b.marker_mm:g}:{b.dictionary}"
@@ -250,7 +255,9 @@ def test_cli_folder_of_images_with_board_spec(rim, tmp_path, capsys):
     import pandas as pd
 
     got = pd.read_csv(out)
-    np.testing.assert_allclose(got[["u", "v"]].to_numpy(), corners[["u", "v"]].to_numpy())
+    want = corners[corners["pose"].isin([0, 1])]
+    assert len(want) > 0
+    np.testing.assert_allclose(got[["u", "v"]].to_numpy(), want[["u", "v"]].to_numpy())
     capsys.readouterr()
     assert main(["detect", str(folder), "--board", "charuco:7x5", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -1,29 +1,36 @@
 """ChArUco detection of one image (issue 16): corners that carry their own ids, so a board cut by
 the image circle's rim still gives correctly labelled corners.
 
-cv2.aruco.CharucoDetector finds the markers and interpolates the chessboard corners from them
-(local homographies, then cornerSubPix). Its ids are the board's (scenes.board: OpenCV's frame is
-ours moved by one square). Before a corner is believed, its id must be certain:
+cv2.aruco finds the markers (ArucoDetector with DETECTOR_PARAMETERS; the candidates it rejected are
+read again along their curved sides, marker_cells.py) and cv2.aruco.CharucoDetector interpolates
+the chessboard corners from them (local homographies, then cornerSubPix). Its ids are the board's
+(scenes.board: OpenCV's frame is ours moved by one square). Each marker's geometry here is the
+affine map at its vertex nearest the point in question (its two sides there): on an HH image a
+homography of a marker's four corners extrapolates badly to the corners beside it. Before a corner
+is believed, its id must be certain:
 
-1. a marker whose quadrilateral is not wholly inside the valid region (RIM_GUARD_PX inside its
-   rim) is dropped: its cells may be cut, and a cut marker can decode as another id;
-2. a marker is confirmed when the homography of its own four corners puts the four corners of
-   another decoded marker within NEIGHBOUR_SQUARES squares of it on the board where that marker
-   was found (within MARKER_TOL of its side), and it is dropped when no neighbour confirms it or
-   more neighbours contradict it than confirm it. A wrong id puts its neighbours at least sqrt(2)
-   squares (about 1.9 marker sides at marker_ratio 0.75) from where they are, so MARKER_TOL
-   separates the two cases by a wide margin;
+1. a marker whose quadrilateral is not wholly inside the image and the valid region (region.RIM_PX
+   inside its rim) is dropped: its cells may be cut, and a cut marker can decode as another id;
+   an id found at two places is dropped;
+2. a marker is confirmed when a diagonal neighbour on the board (the two share a chessboard
+   corner) puts that shared corner where it does, within MARKER_TOL of the shorter marker's
+   shortest side; it is dropped when no neighbour confirms it or more contradict it than confirm
+   it. A wrong id moves the shared corner by at least sqrt(2) squares (about 1.9 shortest marker
+   sides at marker_ratio 0.75, 2.4 at 0.6), so MARKER_TOL separates the cases by a wide margin;
 3. a corner is interpolated from its confirmed adjacent markers only (each corner touches two
-   white squares); where both are confirmed, their two predictions of the corner must agree, and
-   OpenCV's refined corner must lie near them (within MARKER_TOL of a marker side).
+   white squares; MIN_MARKERS of them must be confirmed); where both are, their predictions of the
+   corner must agree, and OpenCV's refined corner must lie within MARKER_TOL of a marker side of
+   them; the final fitted corner within half a cell of them (the next corner is a cell away).
 
-Each confirmed corner is then refined by the project's edge model (subpix.refine_edge_model),
-started from OpenCV's corner, with the board axes from the markers' homographies. The clean X
-junction of a ChArUco corner reaches only the white margin between the markers and the square's
-sides ((1 - marker_ratio) / 2 of a square), so the edge model is given the axes of that clean
-cell: its window (subpix.WINDOW_SQUARES of a cell, kept EDGE_MARGIN edge widths from the cell's
-sides) stays off the markers' cells. A corner the edge model cannot fit, or fits with an outlying
-sigma_px (refine.uncertain), is dropped, and the note counts every dropped corner by its reason.
+Each corner is then refined by the project's edge model (subpix.refine_edge_model), started from
+OpenCV's corner (and, where that fit fails, from the strongest saddle point within half a cell:
+OpenCV's corner can start several px off at the rim), with the board axes from the markers. The
+clean X junction of a ChArUco corner reaches only the white margin between the markers and the
+square's sides ((1 - marker_ratio) / 2 of a square), so the edge model is given the axes of that
+clean cell: its window (subpix.WINDOW_SQUARES of a cell, kept EDGE_MARGIN edge widths from the
+cell's sides) stays off the markers' cells. A corner the edge model cannot fit, or fits with an
+outlying sigma_px (refine.uncertain), is dropped; the note counts every dropped corner by its
+reason, and the corners without a confirmed marker beside them.
 """
 from __future__ import annotations
 
@@ -33,13 +40,15 @@ import numpy as np
 from scenes.board import CharucoBoard
 
 from .images import to_uint8
+from .marker_cells import decode_candidates
 from .refine import corner_axes, uncertain
-from .region import outside_image
+from .region import RIM_PX, near_rim, outside_image
 from .result import ImageResult, empty_result
 from .subpix import refine_edge_model
 
 MARKER_TOL = 0.75           # x the shortest marker side in the image: two predictions closer than this agree
-RIM_GUARD_PX = 2.0          # a marker must lie this far inside the valid region's rim
+MIN_MARKERS = 1             # confirmed markers a corner needs beside it
+SADDLE_SCALE = 0.12         # the saddle search smooths with this x the cell's side (markers' cells blur out)
 # cv2.aruco's marker detector, changed from its defaults: the chessboard's black squares are marker
 # candidates too, each a margin away from a marker, and the default minMarkerDistanceRate (0.125)
 # drops the marker in favour of the square (copies of one marker are merged here instead:
@@ -55,37 +64,35 @@ def is_charuco(board) -> bool:
     return isinstance(board, CharucoBoard)
 
 
-def _detector(board: CharucoBoard):
-    cp = cv2.aruco.CharucoParameters()
-    cp.minMarkers = 1                       # the id rules below decide, not the count alone
-    cp.checkMarkers = False                 # its check of the markers against one board homography refuses
-                                            # every board of an HH image (measured); the rules above check ids
+def find_markers(img8: np.ndarray, board: CharucoBoard):
+    """cv2.aruco's marker detector with DETECTOR_PARAMETERS: (corners (m, 4, 2), ids (m,), the
+    rejected candidates (r, 4, 2))."""
     dp = cv2.aruco.DetectorParameters()
     for k, v in DETECTOR_PARAMETERS.items():
         setattr(dp, k, v)
-    return cv2.aruco.CharucoDetector(board.cv_board(), cp, dp)
+    mc, mi, rej = cv2.aruco.ArucoDetector(board.aruco_dictionary(), dp).detectMarkers(img8)
+    quads = lambda q: np.array([np.asarray(c, np.float64).reshape(4, 2) for c in q]).reshape(-1, 4, 2)  # noqa: E731
+    return quads(mc if mi is not None else ()), (np.zeros(0, int) if mi is None else mi.ravel().astype(int)), quads(rej)
 
 
-def detect_markers_and_corners(img8: np.ndarray, board: CharucoBoard, markers=None):
-    """cv2.aruco.CharucoDetector.detectBoard: (corners (n, 2), corner ids (n,), marker corners
-    (m, 4, 2), marker ids (m,)); markers: (corners, ids) already found, to interpolate from only."""
-    det = _detector(board)
-    if markers is None:
-        cc, ci, mc, mi = det.detectBoard(img8)
-    else:
-        mc_in = tuple(np.asarray(c, np.float32).reshape(1, 4, 2) for c in markers[0])
-        mi_in = np.asarray(markers[1], np.int32).reshape(-1, 1)
-        cc, ci, mc, mi = det.detectBoard(img8, markerCorners=mc_in, markerIds=mi_in)
-    cc = np.zeros((0, 2)) if cc is None else np.asarray(cc, np.float64).reshape(-1, 2)
-    ci = np.zeros(0, int) if ci is None else np.asarray(ci).ravel().astype(int)
-    mc = np.zeros((0, 4, 2)) if mi is None or len(mc) == 0 else np.concatenate(
-        [np.asarray(c, np.float64).reshape(-1, 4, 2) for c in mc])
-    mi = np.zeros(0, int) if mi is None else np.asarray(mi).ravel().astype(int)
-    return cc, ci, mc, mi
+def charuco_corners(img8: np.ndarray, board: CharucoBoard, marker_corners, marker_ids):
+    """cv2.aruco.CharucoDetector.detectBoard from the given markers: (corners (n, 2), ids (n,))."""
+    if not len(marker_ids):
+        return np.zeros((0, 2)), np.zeros(0, int)
+    cp = cv2.aruco.CharucoParameters()
+    cp.minMarkers = 1                       # the id rules above decide, not the count alone
+    cp.checkMarkers = False                 # its check of the markers against one board homography refuses
+                                            # every board of an HH image (measured); the rules above check ids
+    det = cv2.aruco.CharucoDetector(board.cv_board(), cp)
+    mc_in = tuple(np.asarray(c, np.float32).reshape(1, 4, 2) for c in marker_corners)
+    cc, ci, _, _ = det.detectBoard(img8, markerCorners=mc_in, markerIds=np.asarray(marker_ids, np.int32).reshape(-1, 1))
+    if ci is None:
+        return np.zeros((0, 2)), np.zeros(0, int)
+    return np.asarray(cc, np.float64).reshape(-1, 2), np.asarray(ci).ravel().astype(int)
 
 
 class _Markers:
-    """The decoded markers of one image with their homographies (OpenCV's board frame, mm)."""
+    """The decoded markers of one image and the local maps at their corners (OpenCV's board frame, mm)."""
 
     def __init__(self, board: CharucoBoard, corners: np.ndarray, ids: np.ndarray):
         self.board = board
@@ -93,14 +100,24 @@ class _Markers:
         self.ids = ids
         self.corners = corners
         self.obj = obj[ids] if len(ids) else np.zeros((0, 4, 2))
-        self.H = [cv2.getPerspectiveTransform(o.astype(np.float32), c.astype(np.float32))
-                  for o, c in zip(self.obj, corners)]
         self.side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1).min(1) if len(ids) \
             else np.zeros(0)                    # the shortest side of each marker's quad, px
 
+    def local(self, a: int, pts: np.ndarray):
+        """Board points (k, 2) (OpenCV frame, mm) near marker a, through the affine map of its nearest
+        vertex and the two sides there: (image points (k, 2), Jacobians (k, 2, 2) px per mm). A whole
+        homography of the four corners extrapolates badly on an HH image (measured: 1.9 px median
+        error at a corner beside a marker from its true corners, 32 px from a thin one)."""
+        o, c = self.obj[a], self.corners[a]
+        pts = np.asarray(pts, np.float64).reshape(-1, 2)
+        j = np.argmin(np.linalg.norm(pts[:, None] - o[None], axis=-1), axis=1)
+        u = np.stack([o[(j + 1) % 4] - o[j], o[(j - 1) % 4] - o[j]], -1)          # (k, 2, 2) board sides
+        w = np.stack([c[(j + 1) % 4] - c[j], c[(j - 1) % 4] - c[j]], -1)          # their images
+        J = w @ np.linalg.inv(u)
+        return c[j] + (J @ (pts - o[j])[..., None])[..., 0], J
+
     def predict(self, a: int, pts: np.ndarray) -> np.ndarray:
-        """Board points (k, 2) (OpenCV frame, mm) through marker a's homography."""
-        return cv2.perspectiveTransform(np.asarray(pts, np.float64).reshape(-1, 1, 2), self.H[a]).reshape(-1, 2)
+        return self.local(a, pts)[0]
 
     def confirmed(self) -> np.ndarray:
         """(m,) bool: rule 2 of the module docstring."""
@@ -137,24 +154,16 @@ def _merge_copies(mc: np.ndarray, mi: np.ndarray):
 
 
 def _inside_valid(quads: np.ndarray, shape, valid) -> np.ndarray:
-    """(m,) bool: every point of each quad's outline lies RIM_GUARD_PX inside the image and the
-    valid region (rule 1)."""
+    """(m,) bool: every point of each quad's outline lies inside the image, and not within
+    region.RIM_PX of the valid region's rim (rule 1)."""
     t = np.linspace(0, 1, 8, endpoint=False)
     a, b = quads, np.roll(quads, -1, axis=1)
-    pts = a[:, :, None, :] + t[None, None, :, None] * (b - a)[:, :, None, :]      # (m, 4, 8, 2)
-    pts = pts.reshape(len(quads), -1, 2)
+    pts = (a[:, :, None, :] + t[None, None, :, None] * (b - a)[:, :, None, :]).reshape(-1, 2)
     h, w = shape
-    x, y = pts[..., 0], pts[..., 1]
-    ok = (x >= RIM_GUARD_PX) & (y >= RIM_GUARD_PX) & (x <= w - 1 - RIM_GUARD_PX) & (y <= h - 1 - RIM_GUARD_PX)
-    if valid is not None:
-        from scipy import ndimage
-
-        r = int(np.ceil(RIM_GUARD_PX))
-        inner = ndimage.binary_erosion(valid, np.ones((2 * r + 1, 2 * r + 1), bool), border_value=0)
-        xi = np.clip(np.round(x), 0, w - 1).astype(int)
-        yi = np.clip(np.round(y), 0, h - 1).astype(int)
-        ok &= inner[yi, xi]
-    return ok.all(-1)
+    ok = (pts[:, 0] >= RIM_PX) & (pts[:, 1] >= RIM_PX) & (pts[:, 0] <= w - 1 - RIM_PX) & (pts[:, 1] <= h - 1 - RIM_PX)
+    if valid is not None and len(pts):
+        ok &= ~near_rim(np.clip(pts, 0, [w - 1, h - 1]), valid)
+    return ok.reshape(len(quads), -1).all(-1)
 
 
 def _adjacent_markers(board: CharucoBoard) -> np.ndarray:
@@ -171,10 +180,15 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     mask of the pixels that are image (markers and corners outside it, or at its rim, are left out)."""
     n = board.n_corners
     img8 = to_uint8(img)
-    cc, ci, mc, mi = detect_markers_and_corners(img8, board)
+    mc, mi, rejected = find_markers(img8, board)
+    notes = []
+    xc, xi = decode_candidates(img, rejected, board)
+    xnew = ~np.isin(xi, mi)
+    if xnew.any():
+        notes.append(f"{len(np.unique(xi[xnew]))} markers read from candidates OpenCV rejected (curved sides)")
+        mc, mi = np.concatenate([mc, xc[xnew]]), np.concatenate([mi, xi[xnew]])
     if len(mi) == 0:
         return empty_result(board, f"no ArUco marker of {board.dictionary} found", "charuco")
-    notes = []
     mc, mi, twice = _merge_copies(mc, mi)
     if twice:
         notes.append(f"{twice} markers dropped: the same id found at two places")
@@ -189,7 +203,11 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     mk = _Markers(board, mk.corners[conf], mk.ids[conf])
     if len(mk.ids) == 0:
         return empty_result(board, f"{len(mi)} markers found, none with a confirmed id: " + "; ".join(notes), "charuco")
-    cc, ci, _, _ = detect_markers_and_corners(img8, board, (mk.corners, mk.ids))   # from the confirmed only
+    lone = int((~np.isin(_adjacent_markers(board), mk.ids).any(1)).sum())
+    if lone:
+        notes.append(f"{lone} of the board's corners have no confirmed marker beside them ({len(mk.ids)} of its "
+                     f"{board.n_markers} markers confirmed): their ids are unknown, not searched")
+    cc, ci = charuco_corners(img8, board, mk.corners, mk.ids)   # from the confirmed markers only
     uv = np.full((n, 2), np.nan)
     uv[ci] = cc
     uv, dropped = _check_corners(board, mk, uv)
@@ -203,8 +221,9 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     if not have.any():
         notes += [f"{v} corners dropped: {k}" for k, v in dropped.items() if v]
         return empty_result(board, "no ChArUco corner with a certain id: " + "; ".join(notes), "charuco")
-    out, sigma, fitted = _refine(img, board, mk, uv, valid)
-    dropped["the edge model did not fit them"] = int((have & ~fitted).sum())
+    out, sigma, fitted, strayed = _refine(img, board, mk, uv, valid)
+    dropped["the edge model did not fit them"] = int((have & ~fitted & ~strayed).sum())
+    dropped["fitted more than half a cell from their markers' prediction"] = int(strayed.sum())
     out[~fitted], sigma[~fitted] = np.nan, np.nan
     wild = uncertain(sigma)
     if wild.any():
@@ -244,6 +263,8 @@ def _check_corners(board: CharucoBoard, mk: _Markers, uv: np.ndarray):
     mean = np.where(np.isfinite(pred), pred, 0.0).sum(1) / np.maximum(cnt, 1)[:, None]
     ran_off = have & ~disagree & ~(np.linalg.norm(uv - mean, axis=-1) <= tol)
     orphan = have & ~np.isfinite(pred).all(-1).any(-1)          # no confirmed adjacent marker (cannot happen)
+    if MIN_MARKERS > 1:
+        orphan |= have & ~both
     drop = have & (disagree | ran_off | orphan)
     out = uv.copy()
     out[drop] = np.nan
@@ -254,7 +275,7 @@ def _check_corners(board: CharucoBoard, mk: _Markers, uv: np.ndarray):
 
 def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     """Edge-model fit of every corner uv (NaN: none) with the axes of the clean cell (module
-    docstring): (uv, sigma, fitted)."""
+    docstring): (uv, sigma, fitted, strayed: fitted but too far from the markers' prediction)."""
     n = board.n_corners
     pred, idx, obj = _corner_predictions(board, mk)
     s = board.square_mm
@@ -265,8 +286,9 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
             sel = np.nonzero(idx[:, slot] == a)[0]
             if not len(sel):
                 continue
-            for ax, d in enumerate(((s / 2, 0.0), (0.0, s / 2))):
-                e[sel, ax] += mk.predict(a, obj[sel] + d) - mk.predict(a, obj[sel] - d)
+            J = mk.local(a, obj[sel])[1]
+            e[sel, 0] += J[:, :, 0] * s
+            e[sel, 1] += J[:, :, 1] * s
             cnt[sel] += 1
     e /= np.maximum(cnt, 1)[:, None, None]
     grid = uv.reshape(board.inner[1], board.inner[0], 2)
@@ -275,9 +297,51 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     out = np.full((n, 2), np.nan)
     sigma = np.full(n, np.nan)
     fitted = np.zeros(n, bool)
-    if have.any():
-        m = board.margin
-        fit, sig, ok, _ = refine_edge_model(img, uv[have], m * e[have, 0], m * e[have, 1], k_i[have], k_j[have],
-                                            valid=valid)
-        out[have], sigma[have], fitted[have] = fit, np.where(ok, sig, np.nan), ok
-    return out, sigma, fitted
+    start = uv.copy()
+    for _round in range(2):
+        todo = have & ~fitted & np.isfinite(start[:, 0])
+        if not todo.any():
+            break
+        fit, sig, ok, _ = refine_edge_model(img, start[todo], board.margin * e[todo, 0], board.margin * e[todo, 1],
+                                            k_i[todo], k_j[todo], valid=valid)
+        idx_t = np.nonzero(todo)[0]
+        out[idx_t[ok]], sigma[idx_t[ok]], fitted[idx_t[ok]] = fit[ok], sig[ok], True
+        # OpenCV's corner can start several px off at the rim (its local homographies, from marker corners
+        # on curved sides): a corner the fit missed starts again from the strongest saddle point near it
+        start = np.full_like(uv, np.nan)
+        miss = have & ~fitted
+        start[miss] = saddle_near(img, uv[miss], 0.5 * np.linalg.norm(e[miss], axis=-1).min(1))
+    # the id check on the final position: within half a cell of where its markers put the corner (the
+    # next corner of the board lies a cell away)
+    n_pred = np.isfinite(pred[..., 0]).sum(1)
+    mean = np.where(np.isfinite(pred), pred, 0.0).sum(1) / np.maximum(n_pred, 1)[:, None]
+    strayed = fitted & ~(np.linalg.norm(out - mean, axis=-1) <= 0.5 * np.linalg.norm(e, axis=-1).min(1))
+    fitted &= ~strayed
+    return out, sigma, fitted, strayed
+
+
+def saddle_near(img: np.ndarray, pts: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """(n, 2) the strongest saddle point (Hessian determinant most negative, image smoothed at
+    SADDLE_SCALE of the cell, so that the markers' small cells blur out and the board's corner
+    dominates) within `radius` px of each point (n,): a start for the edge model."""
+    from scipy import ndimage
+
+    out = np.full((len(pts), 2), np.nan)
+    h, w = img.shape
+    for k, (p, r) in enumerate(zip(pts, radius)):
+        R = int(np.ceil(r)) + 4
+        x0, y0 = int(round(p[0])), int(round(p[1]))
+        xa, xb, ya, yb = max(x0 - 2 * R, 0), min(x0 + 2 * R + 1, w), max(y0 - 2 * R, 0), min(y0 + 2 * R + 1, h)
+        if xb - xa < 5 or yb - ya < 5:
+            continue
+        patch = ndimage.gaussian_filter(np.asarray(img[ya:yb, xa:xb], np.float64), max(1.0, SADDLE_SCALE * 2 * r))
+        gy, gx = np.gradient(patch)
+        gyy, gyx = np.gradient(gy)
+        _, gxx = np.gradient(gx)
+        sad = gyx ** 2 - gxx * gyy
+        yy, xx = np.mgrid[ya:yb, xa:xb]
+        sad[np.hypot(xx - p[0], yy - p[1]) > r] = -np.inf
+        j = np.unravel_index(np.argmax(sad), sad.shape)
+        if np.isfinite(sad[j]) and sad[j] > 0:
+            out[k] = (xx[j], yy[j])
+    return out
