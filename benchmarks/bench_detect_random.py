@@ -33,7 +33,7 @@ import pandas as pd
 
 from common.atomic import atomic_write_text
 from common.tables import write_table
-from harness.robustness import run_case
+from harness.robustness import pooled, run_case
 from lens_models.random_lens import MODELS, SIZE_PX, describe
 from reports import detect_robustness as DR
 from scenes.random_scene import KINDS
@@ -81,9 +81,7 @@ def main(argv=None) -> int:
               file=sys.stderr, flush=True)
         cases.append(run_case(seed, out / "cases", boards=args.boards, spp=args.spp, size_px=tuple(args.size_px),
                               model=args.model, progress=True, kind=args.kind))
-    truth = pd.concat([c.truth for c in cases], ignore_index=True)
-    corners = pd.concat([c.corners for c in cases], ignore_index=True)
-    report = pd.concat([c.report for c in cases], ignore_index=True)
+    truth, corners, report = pooled(cases)
     table = DR.bin_table(truth, corners)
     boards = DR.board_table(truth, corners, report)
     info = pd.DataFrame([case_row(c) for c in cases])

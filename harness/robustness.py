@@ -62,3 +62,8 @@ def run_case(seed: int, out_root, boards: int = 8, spp: int = 16, size_px=SIZE_P
     corners = corners.assign(seed=seed)
     report = report.assign(seed=seed)
     return Case(seed, lens, scene, truth.assign(seed=seed), corners, report)
+
+
+def pooled(cases) -> tuple:
+    """(truth, corners, report) of many cases, one table each (their seed column tells them apart)."""
+    return tuple(pd.concat([getattr(c, k) for c in cases], ignore_index=True) for k in ("truth", "corners", "report"))

@@ -22,7 +22,7 @@ import pytest
 
 import lens_models as lm
 from harness.render import truth_table
-from harness.robustness import run_case
+from harness.robustness import pooled, run_case
 from lens_models import random_lens as RL
 from reports import detect_robustness as DR
 from scenes.poses import generate_poses, view_angle_deg
@@ -224,14 +224,17 @@ SEEDS = [0, 1, 2, 3, 4, 5]        # the lens model of seed i: MODELS[i % 3]
 BOARDS, SPP, SIZE_PX = 2, 16, (640, 800)
 
 
+def _suite(root, seeds, boards, kind="chessboard"):
+    """(pooled bin table, cases) of seeds, lens model of seed i MODELS[i % 3]."""
+    cases = [run_case(s, root, boards=boards, spp=SPP, size_px=SIZE_PX, model=RL.MODELS[i % 3], kind=kind)
+             for i, s in enumerate(seeds)]
+    truth, corners, _ = pooled(cases)
+    return DR.bin_table(truth, corners), cases
+
+
 @pytest.fixture(scope="module")
 def suite(tmp_path_factory):
-    root = tmp_path_factory.mktemp("robust")
-    cases = [run_case(s, root, boards=BOARDS, spp=SPP, size_px=SIZE_PX, model=RL.MODELS[i % 3])
-             for i, s in enumerate(SEEDS)]
-    truth = pd.concat([c.truth for c in cases], ignore_index=True)
-    corners = pd.concat([c.corners for c in cases], ignore_index=True)
-    return DR.bin_table(truth, corners), cases
+    return _suite(tmp_path_factory.mktemp("robust"), SEEDS, BOARDS)
 
 
 def test_suite_covers_the_field_and_both_board_kinds(suite):
@@ -245,12 +248,7 @@ CHARUCO_SEEDS = [6, 7]            # the lens model of seed i: MODELS[i % 3]; one
 
 @pytest.fixture(scope="module")
 def charuco_suite(tmp_path_factory):
-    root = tmp_path_factory.mktemp("robust_charuco")
-    cases = [run_case(s, root, boards=1, spp=SPP, size_px=SIZE_PX, model=RL.MODELS[i % 3], kind="charuco")
-             for i, s in enumerate(CHARUCO_SEEDS)]
-    truth = pd.concat([c.truth for c in cases], ignore_index=True)
-    corners = pd.concat([c.corners for c in cases], ignore_index=True)
-    return DR.bin_table(truth, corners), cases
+    return _suite(tmp_path_factory.mktemp("robust_charuco"), CHARUCO_SEEDS, 1, kind="charuco")
 
 
 def _table_text(tab):
