@@ -27,6 +27,7 @@ _NEAR_SCAN = 257        # bracketing scan for points close to a moving pupil
 _FIXED_POINT = 2        # pupil-origin updates of the first guess (non-central lenses)
 _NEWTON_FAST = 3        # unguarded Newton steps of the fast path (quadratic from ~1e-3 px)
 _CHUNK = 32768          # project solves in chunks that stay in cache (2x faster at 1e6 points)
+_NEAR_CHUNK = 256       # points per chunk of the near-pupil bracketing scan
 
 
 def ocam_poly(poly) -> np.ndarray:
@@ -253,19 +254,24 @@ class RadialModel(LensModel):
         """First sign change of g on a dense grid, for points near a moving pupil."""
         nodes = np.linspace(0.0, self.rho_max, _NEAR_SCAN)
         ro, zo, dr, dz = self.meridian(nodes)
-        # g and the front test are affine in (r, z): one (n, 3) x (3, nodes) product each
+        # g and the front test are affine in (r, z): (n, 3) x (3, nodes) products, in chunks
+        # of points whose (chunk, nodes) arrays stay in cache
+        G = np.stack([dz, -dr, zo * dr - ro * dz])
+        F = np.stack([dr, dz, -(ro * dr + zo * dz)])
         pts = np.column_stack([r, z, np.ones_like(r)])
-        g = pts @ np.stack([dz, -dr, zo * dr - ro * dz])
-        front = pts @ np.stack([dr, dz, -(ro * dr + zo * dz)]) > 0
-        cross = (g[:, :-1] > 0) & (g[:, 1:] <= 0) & (front[:, :-1] | front[:, 1:])
-        hit = cross.any(axis=1)
-        k = np.argmax(cross, axis=1)
-        lo = nodes[k]
-        hi = np.where(hit, nodes[k + 1], self.rho_max)
-        on_axis = (g[:, 0] == 0) & front[:, 0]
-        lo = np.where(on_axis, 0.0, lo)
-        hi = np.where(on_axis, 0.0, hi)
-        return lo, hi, hit | on_axis
+        lo, hi, ok = np.empty(r.size), np.empty(r.size), np.empty(r.size, dtype=bool)
+        for i in range(0, r.size, _NEAR_CHUNK):
+            p = pts[i:i + _NEAR_CHUNK]
+            g = p @ G
+            front = p @ F > 0
+            cross = (g[:, :-1] > 0) & (g[:, 1:] <= 0) & (front[:, :-1] | front[:, 1:])
+            hit = cross.any(axis=1)
+            k = np.argmax(cross, axis=1)
+            on_axis = (g[:, 0] == 0) & front[:, 0]
+            lo[i:i + _NEAR_CHUNK] = np.where(on_axis, 0.0, nodes[k])
+            hi[i:i + _NEAR_CHUNK] = np.where(on_axis, 0.0, np.where(hit, nodes[k + 1], self.rho_max))
+            ok[i:i + _NEAR_CHUNK] = hit | on_axis
+        return lo, hi, ok
 
     def project(self, p, jac=False):
         p = np.asarray(p, dtype=np.float64)
