@@ -16,7 +16,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .grid import check_rows, grid_handedness, place_missing
 from .grow import grow_grid
+from .images import ImageError
+from .xgrid import find_board
 
 SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
 CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -46,6 +49,13 @@ def grow_finder(img8, board, valid=None) -> Found:
     return Found(corners, reason)
 
 
+def xgrid_finder(img8, board, valid=None) -> Found:
+    """xgrid.find_board: X junctions found one by one, linked along their own two lines and grown
+    into the board's grid (sheared, anisotropic, small cells; boards cut by the image circle)."""
+    corners, reason = find_board(img8, board.inner, valid)
+    return Found(corners, reason)
+
+
 def clahe(img8):
     """Local contrast normalisation (a preprocessing step)."""
     return cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(img8)
@@ -69,8 +79,25 @@ FINDERS = (
     ("sb-x2", None, upsampled(sb)),
     ("classic", None, classic),
     ("classic-x2", clahe, upsampled(classic)),
+    ("xgrid", None, xgrid_finder),
     ("grow", None, grow_finder),
 )
+
+
+def grid_fault(grid: np.ndarray) -> str:
+    """What is wrong with a finder's grid that no orientation can mend ("" if nothing): cells of
+    both handedness (it folds) or rows that jump (grid.check_rows). Such a grid is not taken, so the
+    next finder is tried (findChessboardCorners sometimes returns a folded grid of a board that a
+    later finder finds whole)."""
+    hand = grid_handedness(grid)
+    hand = hand[np.isfinite(hand)]
+    if len(hand) and not (np.all(hand == hand[0]) and hand[0] != 0):
+        return "its grid folds over itself (cells of both handedness)"
+    try:
+        check_rows(grid if np.isfinite(grid).all() else place_missing(grid))
+    except ImageError as exc:
+        return str(exc)
+    return ""
 
 
 def search(img8: np.ndarray, board, finders=FINDERS, valid=None):
@@ -81,7 +108,11 @@ def search(img8: np.ndarray, board, finders=FINDERS, valid=None):
     for name, pre, finder in finders:
         found = finder(pre(img8) if pre else img8, board, valid)
         if found.corners is not None and len(found.corners) == nx * ny:
-            return found.corners.reshape(ny, nx, 2), name
+            grid = found.corners.reshape(ny, nx, 2)
+            bad = grid_fault(grid)
+            if not bad:
+                return grid, name
+            found.reason = f"{name}: {bad}, not taken"
         if found.reason:
             reasons.append(found.reason)
     return None, "+".join(n for n, _, _ in finders) + "".join(f"; {r}" for r in reasons)

@@ -56,7 +56,12 @@ def edge_links(img: np.ndarray, pts: np.ndarray, k: int = 8) -> np.ndarray:
     b = nb.ravel()
     a, b = np.minimum(a, b), np.maximum(a, b)
     pairs = np.unique(np.stack([a, b], -1), axis=0)
-    p, q = pts[pairs[:, 0]], pts[pairs[:, 1]]
+    return pairs[on_edge(img, pts[pairs[:, 0]], pts[pairs[:, 1]])]
+
+
+def on_edge(img: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(m,) the segments p-q (m, 2) run along a board edge: at 30, 50 and 70% of the way the two
+    sides differ strongly (0.35 of the image's p95 - p5) and with the same sign."""
     seg = q - p
     length = np.linalg.norm(seg, axis=-1)
     normal = np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-9)[:, None]
@@ -71,7 +76,7 @@ def edge_links(img: np.ndarray, pts: np.ndarray, k: int = 8) -> np.ndarray:
     contrast = float(np.percentile(img, 95) - np.percentile(img, 5)) or 1e-6
     strong = np.abs(diff) > 0.35 * contrast
     same_sign = np.all(np.sign(diff) == np.sign(diff[:, :1]), axis=1)
-    return pairs[np.all(strong, axis=1) & same_sign & (length > 2.0)]
+    return np.all(strong, axis=1) & same_sign & (length > 2.0)
 
 
 def label_grid(pts: np.ndarray, links: np.ndarray, seed: int | None = None):
@@ -166,11 +171,17 @@ def grow_grid(img8, size, valid=None):
     if ij is None:
         return None, ""
     have = np.isfinite(ij[:, 0])
-    ij = ij[have].astype(int)
-    pts = pts[have]
+    return board_grid(pts[have], ij[have].astype(int), size)
+
+
+def board_grid(pts: np.ndarray, ij: np.ndarray, size):
+    """Labelled corners (pts (n, 2), integer grid coordinates ij (n, 2)) as the board of `size`
+    inner corners: (corners in OpenCV's order, NaN where missing, ""), or (None, why not). The labels
+    must span the whole board (every row and column of it), in either orientation; up to
+    MAX_MISSING of the corners may be missing (cut off by the image circle)."""
     if not len(ij):
         return None, ""
-    ij -= ij.min(axis=0)
+    ij = ij - ij.min(axis=0)
     span = tuple(int(v) for v in ij.max(axis=0) + 1)
     rejected = (None, piece_reason(len(ij), span, size))
     if len(ij) < (1 - MAX_MISSING) * size[0] * size[1]:
