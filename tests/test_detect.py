@@ -182,12 +182,12 @@ def test_cli_folder_without_board_size_is_a_one_line_error(tmp_path):
 # --- rendered hyper-hemispherical boards against truth ----------------------------------------------
 
 @pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
+def rendered(render_cache):
     pytest.importorskip("mitsuba")
     from harness.dataset import load_dataset
-    from harness.render import render_dataset
+    from harness.render import render_cached
 
-    out = render_dataset(None, _scene(), tmp_path_factory.mktemp("detect_ds"), progress=False)
+    out = render_cached(None, _scene(), render_cache, progress=False)
     ds = load_dataset(out)
     blind, blind_rep = D.detect_dataset(out, mode="blind")
     seeded, _ = D.detect_dataset(out, mode="seeded", seed_offset_px=0.5, seed=3)
@@ -279,17 +279,17 @@ def test_issue_target_blind_rms_to_120_degrees(rendered):
 
 
 @pytest.fixture(scope="module")
-def many_boards(tmp_path_factory):
+def many_boards(render_cache):
     """The accuracy scene's kind with 32 boards (seed 11) at 1024 px: some boards cross the image
     circle's rim. Rendered only (about 20 s)."""
     pytest.importorskip("mitsuba")
     from harness.dataset import load_dataset
-    from harness.render import render_dataset
+    from harness.render import render_cached
     from scenes.scene import load_scene
 
     d = accuracy_scene(1024)
     d["poses"]["count"], d["seed"] = 32, 11
-    return load_dataset(render_dataset(None, load_scene(d), tmp_path_factory.mktemp("many_ds"), progress=False))
+    return load_dataset(render_cached(None, load_scene(d), render_cache, progress=False))
 
 
 FINDER_LEAK = """
@@ -374,14 +374,13 @@ def rim_scene() -> dict:
 
 
 @pytest.fixture(scope="module")
-def rim_set(tmp_path_factory):
+def rim_set(render_cache):
     pytest.importorskip("mitsuba")
     from harness.dataset import load_dataset
-    from harness.render import render_dataset
+    from harness.render import render_cached
     from scenes.scene import load_scene
 
-    return load_dataset(render_dataset(None, load_scene(rim_scene()), tmp_path_factory.mktemp("rim_ds"),
-                                       progress=False))
+    return load_dataset(render_cached(None, load_scene(rim_scene()), render_cache, progress=False))
 
 
 def _hhcal(*argv):

@@ -46,10 +46,9 @@ def pose_rt(poses, k):
 
 
 @pytest.fixture(scope="module")
-def small_dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds") / "ci"
-    hr.render_dataset(None, CI_SMALL, out, progress=False)
-    return out
+def small_dataset(render_cache):
+    """ci_small, rendered once per run (the session's content-addressed cache); read only."""
+    return hr.render_cached(None, CI_SMALL, render_cache, progress=False)
 
 
 # --- sensor ----------------------------------------------------------------------------------
