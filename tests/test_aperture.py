@@ -160,7 +160,7 @@ def test_white_scene_render_gives_the_illumination_and_is_deterministic(presc):
     v, u = np.mgrid[:128, :128]
     rho = np.hypot(u - m.center[0], v - m.center[1])
     rr = np.linspace(0.0, 61.0, 16)
-    ri = m.pupil.illumination(rr * m.pitch, 160)
+    ri = m.pupil.illumination(rr * m.pitch, 128)
     for r0 in (4.0, 20.0, 40.0, 55.0, 59.0):
         ring = np.abs(rho - r0) < 1.5
         want = np.interp(rho[ring], rr, ri).mean()
@@ -169,7 +169,7 @@ def test_white_scene_render_gives_the_illumination_and_is_deterministic(presc):
     assert np.all(img[rho > m.rho_max + 0.75] == 0) and img[rho < 60].min() > 0
 
 
-def test_closing_the_stop_converges_to_the_chief_ray(presc, rng):
+def test_closing_the_stop_converges_to_the_chief_ray(presc, f28):
     """Ray level: the weighted mean direction of a film point's aperture rays against its chief ray
     (unproject, the truth), in pixels (angle / IFOV): within 0.01 px at f/32, and the f/2.8 bundle's
     offset (the aperture bias issue 17 studies) several times larger. The render
@@ -178,7 +178,7 @@ def test_closing_the_stop_converges_to_the_chief_ray(presc, rng):
     a, b = a.ravel(), b.ravel()
     off = {}
     for n in (2.8, 32.0):
-        m = TracedModel((256, 256), None, 110.0, presc, H110 / 124.0, sampling="aperture", f_number=n)
+        m = f28 if n == 2.8 else TracedModel((256, 256), None, 110.0, presc, H110 / 124.0, sampling="aperture", f_number=n)
         rho = m.rho_max * np.sqrt(np.random.default_rng(3).uniform(0.0, 0.97 ** 2, 16))
         phi = np.random.default_rng(4).uniform(0, 2 * np.pi, rho.size)
         q = m.center + np.stack([rho * np.cos(phi), rho * np.sin(phi)], -1)
