@@ -24,7 +24,7 @@ class _Profile(AmeSearch):
     def __init__(self, f):
         self.f, self.cache, self.opts = f, {}, Options()
 
-    def cost(self, rho_s):
+    def cost(self, rho_s, ftol=None):
         self.cache.setdefault(float(rho_s), self.f(rho_s))
         return self.cache[float(rho_s)]
 

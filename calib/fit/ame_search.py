@@ -10,12 +10,15 @@ from ..checks import CalibError
 from ..problem import BundleProblem
 from .stages import STAGE_FTOL, WORK_ZENITH, run_stage
 
-# The scan's joint fits only rank rho_s values (grid cells, then Brent inside the best one) and
-# warm-start the final fit, which runs to the solver's full tolerance with rho_s free: they stop
+# The grid's joint fits only rank grid cells, whose costs differ by many chi^2 units: they stop
 # when a step lowers the cost by less than this fraction, i.e. by less than SCAN_FTOL x (m - p)
-# in chi^2 units (0.006 on 6,000 residuals), far below the chi^2 differences between grid cells
-# (issue 19: run to 1e-12 they took 17-25 iterations each, most of the pipeline's time).
+# in chi^2 units (0.006 on 6,000 residuals), instead of running to the solver's 1e-12 (issue 19:
+# so run they took 17-25 iterations each, most of the pipeline's time). Brent's points, 1 px
+# apart inside the best cell, differ by far less, and the best of them starts the final fit
+# (where the profile is flat, e.g. a central truth, that start decides where the final fit
+# stops): they keep the full tolerance, FINE_FTOL.
 SCAN_FTOL = STAGE_FTOL
+FINE_FTOL = 1e-12
 
 
 class AmeSearch:
@@ -95,7 +98,7 @@ class AmeSearch:
         self.cache[float(rho_s)] = (res, prob, lo, hi)
         return res
 
-    def joint(self, rho_s):
+    def joint(self, rho_s, ftol=SCAN_FTOL):
         rho_s = float(rho_s)
         if rho_s in self.cache:
             return self.cache[rho_s][0]
@@ -109,17 +112,17 @@ class AmeSearch:
                        lo, hi, max_iter=self.opts.search_iter, ftol=STAGE_FTOL)
         x1 = r0.x if np.isfinite(r0.cost) else np.clip(x0, lo, hi)
         res = run_stage(prob, x1, self.free(), True, self.opts, self.stages, label + ": joint", lo, hi,
-                        max_iter=self.opts.search_iter, ftol=SCAN_FTOL)
+                        max_iter=self.opts.search_iter, ftol=ftol)
         if not np.isfinite(res.cost) and self.x_central is not None:
             # the neighbour's solution leaves a corner outside this rho_s's valid range: restart
             res = run_stage(prob, np.clip(self.x_central, lo, hi), self.free(), True, self.opts, self.stages,
                             f"ame{'' if self.pupil else ' no-pupil'} joint at rho_s {rho_s:.4f} from the central fit",
-                            lo, hi, max_iter=self.opts.search_iter, ftol=SCAN_FTOL)
+                            lo, hi, max_iter=self.opts.search_iter, ftol=ftol)
         self.cache[rho_s] = (res, prob, lo, hi)
         return res
 
-    def cost(self, rho_s):
-        res = self.joint(rho_s)
+    def cost(self, rho_s, ftol=SCAN_FTOL):
+        res = self.joint(rho_s, ftol)
         return res.cost if np.isfinite(res.cost) else np.inf
 
     def search(self, grid, start_index):
@@ -140,7 +143,7 @@ class AmeSearch:
         k = int(np.argmin(costs))
         lo, hi = float(grid[max(k - 1, 0)]), float(grid[min(k + 1, n - 1)])
         if hi > lo:
-            scipy.optimize.minimize_scalar(self.cost, bounds=(lo, hi), method="bounded",
+            scipy.optimize.minimize_scalar(lambda r: self.cost(r, FINE_FTOL), bounds=(lo, hi), method="bounded",
                                            options={"xatol": self.opts.rho_s_xtol, "maxiter": self.opts.rho_s_brent_iter})
         rs = np.array(sorted(self.cache))
         best = min(rs, key=self.cost)
