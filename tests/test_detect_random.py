@@ -280,9 +280,9 @@ def test_charuco_corners_never_mislabelled(charuco_suite):
     assert tab["wrong_ids"].sum() == 0, _table_text(tab)
 
 
-@pytest.mark.xfail(strict=True, reason="measured with HEAD's detector (aa44937), which has no ChArUco detection (its "
-                   "chessboard finders reject the boards): 0 of the 69 visible corners on CHARUCO_SEEDS found "
-                   "(30 on whole boards, 39 on boards cut by the rim), 0 wrong ids")
+@pytest.mark.xfail(strict=True, reason="measured with HEAD's detector (1f6378b: ChArUco detection of d350ca0 and "
+                   "ad42967) on CHARUCO_SEEDS: 44 of the 69 visible corners found to 125 deg (0.64; whole boards 22 "
+                   "of 30, boards cut by the rim 22 of 39), 0 wrong ids")
 def test_charuco_corners_found_to_125_deg(charuco_suite):
     """ChArUco boards: >= 80% of the visible corners (boards whole or cut by the rim) found to 125 deg."""
     tab, _ = charuco_suite
