@@ -17,8 +17,9 @@ DIR/data_<size>; boards from 0 to 120 degrees zenith, 16 spp). For each image: h
 blind detection (the valid region measured from the image, finders with fallbacks, orientation,
 checks, subpixel refinement) and
 cv2.findChessboardCornersSB(EXHAUSTIVE | ACCURACY) alone on the same 8-bit image, alternated,
-`reps` times each; the table gives median seconds per image, the ratio, and how many boards each
-found. Image reading is not timed. Prints a markdown table and writes it with a JSON copy to DIR.
+`reps` times each; the table gives median seconds per image, the ratio, the ratio on the images
+SB finds (the issue's target: at most 1.5; summed seconds over those images, and the range of the
+per-image ratios), and how many boards each found. Image reading is not timed. Prints a markdown table and writes it with a JSON copy to DIR.
 """
 from __future__ import annotations
 
@@ -143,7 +144,7 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
     ds = load_dataset(render_dataset(None, load_scene(bench_scene(size, poses)), out_dir / f"data_{size}",
                                      progress=False))
     board = D.scene_board(ds.scene)
-    ours, sb, found_ours, found_sb = [], [], 0, 0
+    ours, sb, found_ours, found_sb, sb_ok = [], [], 0, 0, []
     for i, path in enumerate(ds.image_paths):
         img = D.read_image(path)
         img8 = D.to_uint8(img)
@@ -153,19 +154,26 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
         ours.append(t_ours)
         found_sb += bool(ok_sb)
         found_ours += res.ok
+        sb_ok.append(bool(ok_sb))
         print(f"bench-detect {size}px [{i + 1}/{len(ds.image_paths)}]: ours {t_ours:.2f} s ({res.detector if res.ok else 'no board: ' + res.reason}), "
               f"SB alone {t_sb:.2f} s ({'found' if ok_sb else 'not found'})", file=sys.stderr, flush=True)
     n = len(ds.image_paths)
+    on_sb = [(o, b) for o, b, k in zip(ours, sb, sb_ok) if k]      # the issue's target: images SB finds
+    per_image = [o / b for o, b in on_sb]
     return {"size": size, "images": n, "ours_s": statistics.mean(ours), "sb_s": statistics.mean(sb),
-            "ratio": statistics.mean(ours) / statistics.mean(sb), "found_ours": found_ours, "found_sb": found_sb}
+            "ratio": statistics.mean(ours) / statistics.mean(sb), "found_ours": found_ours, "found_sb": found_sb,
+            "ratio_sb_found": (sum(o for o, _ in on_sb) / sum(b for _, b in on_sb)) if on_sb else float("nan"),
+            "ratio_sb_found_range": [min(per_image), max(per_image)] if per_image else None}
 
 
 def table(rows) -> str:
-    lines = ["| image | images | blind detect (s/img) | findChessboardCornersSB alone (s/img) | ratio | boards found: ours / SB |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| image | images | blind detect (s/img) | findChessboardCornersSB alone (s/img) | ratio | ratio on images SB "
+             "finds (target <= 1.5): all, per image | boards found: ours / SB |", "|---|---|---|---|---|---|---|"]
     for r in rows:
+        rng = r["ratio_sb_found_range"]
+        span = f"{rng[0]:.2f}-{rng[1]:.2f}" if rng else "-"
         lines.append(f"| {r['size']} px | {r['images']} | {r['ours_s']:.2f} | {r['sb_s']:.2f} | {r['ratio']:.2f} | "
-                     f"{r['found_ours']} / {r['found_sb']} |")
+                     f"{r['ratio_sb_found']:.2f}, {span} | {r['found_ours']} / {r['found_sb']} |")
     return "\n".join(lines)
 
 
