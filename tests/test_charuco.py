@@ -188,7 +188,7 @@ def rim(tmp_path_factory):
 def test_rim_boards_zero_wrong_ids_and_cut_boards_labelled(rim):
     """Every detected corner is a visible corner within 0.5 px of its own id's truth (zero wrong ids),
     boards cut by the rim give their corners, and the detector's error is of the size of the
-    uncertainty it reports (within 2x: measured 0.068 px RMS per coordinate against a median
+    uncertainty it reports (within 2x: measured 0.074 px RMS per coordinate against a median
     sigma_px of 0.042, the edge model's small windows between the markers)."""
     ds, corners, report = rim
     m = corners.merge(ds.truth[["pose", "corner", "u", "v", "visible"]], on=["pose", "corner"], suffixes=("", "_t"))
@@ -212,10 +212,10 @@ def test_rim_boards_zero_wrong_ids_and_cut_boards_labelled(rim):
 
 
 @pytest.mark.mitsuba
-@pytest.mark.xfail(strict=True, reason="issue 16 target not met at 1024 px: blind ChArUco detection finds 41 "
-                   "of the 63 visible corners to 125 degrees on these 4 boards (65%), 91 of 131 (69%) on the "
-                   "8 boards of scenes/charuco_rim.toml (105 of 131, 80%, on them at 2048 px; python -m "
-                   "benchmarks.bench_charuco); the misses lie at 100-125 degrees, zero wrong ids")
+@pytest.mark.xfail(strict=True, reason="issue 16 target not met at 1024 px: blind ChArUco detection finds 48 "
+                   "of the 63 visible corners to 125 degrees on these 4 boards (76%), 103 of 131 (79%) on the "
+                   "8 boards of scenes/charuco_rim.toml (109 of 131, 83%, on them at 2048 px: met there; python "
+                   "-m benchmarks.bench_charuco); the misses lie at 100-125 degrees, zero wrong ids")
 def test_issue_target_80_percent_of_visible_corners_to_125_degrees(rim):
     ds, corners, _ = rim
     vis = ds.truth[(ds.truth["visible"] == 1) & (ds.truth["zenith_deg"] <= 125.0)]

@@ -41,7 +41,7 @@ from scenes.board import CharucoBoard
 
 from .images import to_uint8
 from .marker_cells import decode_candidates
-from .refine import corner_axes, uncertain
+from .refine import SIGMA_OUTLIER, corner_axes, uncertain
 from .region import RIM_PX, near_rim, outside_image
 from .result import ImageResult, empty_result
 from .subpix import refine_edge_model
@@ -55,9 +55,12 @@ SADDLE_SCALE = 0.12         # the saddle search smooths with this x the cell's s
 # _merge_copies); the HH lens shears and shrinks the markers, so each cell is sampled with 8 px
 # instead of 4 and a wider margin of each cell is ignored (measured on a rim scene of 8 boards,
 # 104 markers wholly visible: 5 decoded with the defaults, 50 with these; error correction stays
-# at its default, since more of it decoded more markers with wrong ids)
+# at its default, since more of it decoded more markers with wrong ids); the marker corners are
+# refined to subpixel (they predict the chessboard corners beside them: 103 instead of 101 of 131
+# corners found to 125 degrees on scenes/charuco_rim.toml at 1024 px)
 DETECTOR_PARAMETERS = {"minMarkerDistanceRate": 0.0, "perspectiveRemovePixelPerCell": 8,
-                       "perspectiveRemoveIgnoredMarginPerCell": 0.25}
+                       "perspectiveRemoveIgnoredMarginPerCell": 0.25,
+                       "cornerRefinementMethod": cv2.aruco.CORNER_REFINE_SUBPIX}
 
 
 def is_charuco(board) -> bool:
@@ -226,9 +229,14 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     dropped["fitted more than half a cell from their markers' prediction"] = int(strayed.sum())
     out[~fitted], sigma[~fitted] = np.nan, np.nan
     wild = uncertain(sigma)
+    ok_s = np.isfinite(sigma)
+    if ok_s.sum() >= 4:     # the mirror of refine.uncertain: a fit far below the image's noise matched its few
+        # pixels exactly (a window cut by the rim; measured: 18 pixels, 5.8 px off its corner, sigma_px 0.000)
+        wild |= ok_s & (sigma < np.median(sigma[ok_s]) / SIGMA_OUTLIER)
     if wild.any():
         out[wild], sigma[wild] = np.nan, np.nan
-        dropped["uncertainty above the image's outlier limit"] = int(wild.sum())
+        dropped[f"uncertainty beyond {SIGMA_OUTLIER:g}x (or below 1/{SIGMA_OUTLIER:g}) of the image's median"] = \
+            int(wild.sum())
     notes += [f"{v} corners dropped: {k}" for k, v in dropped.items() if v]
     if not np.isfinite(out[:, 0]).any():
         return empty_result(board, "no ChArUco corner could be fitted by the edge model: " + "; ".join(notes), "charuco")
@@ -297,26 +305,34 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     out = np.full((n, 2), np.nan)
     sigma = np.full(n, np.nan)
     fitted = np.zeros(n, bool)
-    start = uv.copy()
-    for _round in range(2):
-        todo = have & ~fitted & np.isfinite(start[:, 0])
-        if not todo.any():
-            break
-        fit, sig, ok, _ = refine_edge_model(img, start[todo], board.margin * e[todo, 0], board.margin * e[todo, 1],
-                                            k_i[todo], k_j[todo], valid=valid)
-        idx_t = np.nonzero(todo)[0]
-        out[idx_t[ok]], sigma[idx_t[ok]], fitted[idx_t[ok]] = fit[ok], sig[ok], True
-        # OpenCV's corner can start several px off at the rim (its local homographies, from marker corners
-        # on curved sides): a corner the fit missed starts again from the strongest saddle point near it
-        start = np.full_like(uv, np.nan)
-        miss = have & ~fitted
-        start[miss] = saddle_near(img, uv[miss], 0.5 * np.linalg.norm(e[miss], axis=-1).min(1))
     # the id check on the final position: within half a cell of where its markers put the corner (the
     # next corner of the board lies a cell away)
     n_pred = np.isfinite(pred[..., 0]).sum(1)
     mean = np.where(np.isfinite(pred), pred, 0.0).sum(1) / np.maximum(n_pred, 1)[:, None]
-    strayed = fitted & ~(np.linalg.norm(out - mean, axis=-1) <= 0.5 * np.linalg.norm(e, axis=-1).min(1))
-    fitted &= ~strayed
+    half = 0.5 * np.linalg.norm(e, axis=-1).min(1)
+    # starts, in turn for the corners not fitted yet: OpenCV's corner; the strongest saddle point within
+    # half a cell of it (OpenCV's corner can start several px off at the rim, where its local
+    # homographies from marker corners on curved sides mispredict); the markers' prediction; the
+    # strongest saddle point near that
+    starts = (lambda sel: uv[sel], lambda sel: saddle_near(img, uv[sel], half[sel]), lambda sel: mean[sel],
+              lambda sel: saddle_near(img, mean[sel], half[sel]))
+    strayed = np.zeros(n, bool)
+    for make in starts:
+        miss = np.nonzero(have & ~fitted)[0]
+        if not len(miss):
+            break
+        st = make(miss)
+        use = np.isfinite(st).all(1)
+        idx, st = miss[use], st[use]
+        if not len(idx):
+            continue
+        fit, sig, ok, info = refine_edge_model(img, st, board.margin * e[idx, 0], board.margin * e[idx, 1], k_i[idx],
+                                               k_j[idx], valid=valid)
+        near = np.linalg.norm(fit - mean[idx], axis=-1) <= half[idx]
+        strayed[idx[ok & ~near]] = True
+        good = ok & near
+        out[idx[good]], sigma[idx[good]], fitted[idx[good]] = fit[good], sig[good], True
+    strayed &= ~fitted
     return out, sigma, fitted, strayed
 
 
