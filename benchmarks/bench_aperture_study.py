@@ -80,13 +80,15 @@ def configurations(cfg, f_numbers, out: Path):
     return rows
 
 
+def _labels(scene, focus_mm):
+    return [f"{lo / 1000:.2g}-{hi / 1000:.2g} m" + (" (focus)" if focus_mm is not None and lo <= focus_mm <= hi else "")
+            for lo, hi in scene.distance_ranges]
+
+
 def distance_classes(scene, focus_mm):
     """pose -> label of its distance range (near_far: pose p on range p % len(ranges))."""
     ranges = scene.distance_ranges
-    labels = []
-    for lo, hi in ranges:
-        lab = f"{lo / 1000:.2g}-{hi / 1000:.2g} m"
-        labels.append(lab + (" (focus)" if focus_mm is not None and lo <= focus_mm <= hi else ""))
+    labels = _labels(scene, focus_mm)
     if scene.poses["mode"] != "near_far":
         return lambda p: labels[0]
     return lambda p: labels[int(p) % len(ranges)]
@@ -121,6 +123,51 @@ def study_errors(tag, f_number, study: Path, chief, modes, dist_of):
             e = corner_errors(read_corners(f), truth, chief.center, dist_of)
             parts.append(e.assign(tag=tag, f_number=np.nan if f_number is None else f_number, mode=mode))
     return (pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()), diff
+
+
+def bundle_bias(lens, chief, zen_deg, distance_mm, k: int = 64) -> np.ndarray:
+    """The corner bias the aperture's ray bundle predicts (radial, px, + outward), per zenith: for the
+    pixel the chief ray of an object point X (distance_mm away, azimuth 0) lands on, the bundle of
+    that pixel's aperture rays (a k x k grid over the pupil samples, weighted by their radiometric
+    weight) crosses the plane through X normal to the line of sight at a weighted centroid c; the
+    image of a corner at X then sits where the bundle is centred on X, -(project(c) - project(X))
+    to first order. A second path to the bias: ray geometry alone, no render, no detector."""
+    g = (np.arange(k) + 0.5) / k
+    s1, s2 = (a.ravel() for a in np.meshgrid(g, g))
+    out = []
+    for z in np.radians(np.asarray(zen_deg, dtype=np.float64)):
+        n = np.array([np.sin(z), 0.0, np.cos(z)])
+        X = distance_mm * n
+        q, ok = chief.project(X[None])
+        if not ok[0]:
+            out.append(np.nan)
+            continue
+        ox, oy, oz, dx, dy, dz, w = lens.aperture_rays(np.full(s1.size, q[0, 0]), np.full(s1.size, q[0, 1]), s1, s2)
+        o, d, w = np.stack([ox, oy, oz], -1), np.stack([dx, dy, dz], -1), np.asarray(w, dtype=np.float64)
+        keep = (w > 0) & (np.abs(d @ n) > 1e-9)
+        P = o[keep] + (((X - o[keep]) @ n) / (d[keep] @ n))[:, None] * d[keep]
+        c = (w[keep, None] * P).sum(0) / w[keep].sum()
+        qc, okc = chief.project(c[None])
+        r = (q[0] - chief.center) / max(float(np.hypot(*(q[0] - chief.center))), 1e-12)
+        out.append(float(-(qc[0] - q[0]) @ r) if okc[0] else np.nan)
+    return np.array(out)
+
+
+def predicted_bins(configs, chief, scene, focus_mm, bin_deg, quiet) -> pd.DataFrame:
+    """bundle_bias at each zenith bin's middle, per aperture configuration and distance class (its
+    range's middle); "all" at the focus distance."""
+    rows = []
+    mids = np.arange(bin_deg / 2, float(scene.poses["zenith_deg"][1]), bin_deg)
+    dists = [(lab, 0.5 * (lo + hi)) for lab, (lo, hi) in zip(_labels(scene, focus_mm), scene.distance_ranges)]
+    for tag, fnum, lens_file, why in configs:
+        if fnum is None or why:
+            continue
+        lens = scene.lens_for_render(lm.load(lens_file))
+        _say(f"{tag}: bundle centroids at {len(mids)} zeniths x {len(dists)} distances", quiet)
+        for lab, dmm in dists + [("all", focus_mm)]:
+            for zm, b in zip(mids, bundle_bias(lens, chief, mids, dmm)):
+                rows.append({"tag": tag, "distance": lab, "zenith_lo": zm - bin_deg / 2, "predicted_r": b})
+    return pd.DataFrame(rows, columns=["tag", "distance", "zenith_lo", "predicted_r"])
 
 
 def blurred_copy(src: Path, dst: Path, blur_px: float) -> Path:
@@ -217,6 +264,8 @@ def run(argv=None) -> int:
                     help="run only these configurations (chief, f/2.8, ...); the others' finished studies are read")
     ap.add_argument("--blur-control", type=float, nargs="*", default=[], metavar="SIGMA_PX",
                     help="also detect (seeded) the chief-ray render with these Gaussian blurs (no aperture)")
+    ap.add_argument("--no-predict", dest="predict", action="store_false",
+                    help="leave out the bias the ray bundles' centroids predict (bundle_bias)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     out = Path(a.out)
@@ -301,6 +350,9 @@ def run(argv=None) -> int:
         err = rep.with_chief_reference(err, chief_err)
         err.loc[err["tag"] == "chief", ["d_r", "d_t"]] = np.nan       # itself: no aperture part to measure
     bins = rep.bin_table(err)
+    if a.predict and base.focus_mm is not None:
+        pred = predicted_bins(configs, chief, scene, float(base.focus_mm), 10.0, a.quiet)
+        bins = bins.merge(pred, on=["tag", "distance", "zenith_lo"], how="left")
     mdf = pd.DataFrame(models)
     for name, df in (("aperture_corners", err), ("aperture_bins", bins), ("aperture_models", mdf),
                      ("aperture_decomposition", rep.decomposition(bins))):
@@ -356,7 +408,7 @@ def markdown(record, bins, mdf, modes, tags, dists, cfg, scene) -> str:
     L += [f"| {r.tag} | {r.mode} | {r.n} | {r.rms_coord:.4f} | {r.bias_rms:.4f} | {r.spread_rms:.4f} | "
           f"{'' if np.isnan(r.vs_chief_rms) else f'{r.vs_chief_rms:.4f}'} |" for r in dec.itertuples()]
     for mode in modes:
-        L += ["", f"## {mode} corners minus the chief-ray truth: radial bias +- standard error / spread sd_r (px)", "",
+        L += ["", f"## {mode} corners minus the chief-ray truth: radial bias +- standard error / spread sd_r (px); [bundle: the bias the ray bundle's centroid predicts]", "",
               markdown_bins(bins, mode, tags, dists)]
     if len(mdf):
         cols = [c for c in ("tag", "model", "corners", "rms_coord_in90_px", "rms_coord_out90_px", "ray_p95_deg_in90",

@@ -16,6 +16,9 @@ mean error vector makes (the rest is the spread: mean(du^2 + dv^2) = bias_r^2 + 
 var(e_r) + var(e_t)). vs_chief: the same corner's error minus its error in the chief-ray render (same poses,
 same seed): the aperture's own bias with the detector's common bias taken out.
 
+predicted_r (when the study adds it): the bias the aperture's ray bundle predicts from ray geometry
+alone (bench_aperture_study.bundle_bias), beside the measured one in tables and plots (dashed).
+
 Figures: bias against zenith (one panel per distance class, a line per f-number), the bias vector
 field over the image (grid-cell means of (du, dv), arrows scaled), written as PNG beside CSV.
 """
@@ -103,7 +106,11 @@ def plot_bias_vs_zenith(bins: pd.DataFrame, path, mode: str = "seeded", column: 
     for ax, dist in zip(axes[0], dists):
         for i, (tag, g) in enumerate(b[b["distance"] == dist].groupby("tag", sort=False)):
             mid = 0.5 * (g["zenith_lo"] + g["zenith_hi"])
-            ax.errorbar(mid + 0.6 * (i - 1.5), g[column], yerr=g[sem], marker="o", ms=3, lw=1.2, capsize=2, label=tag)
+            line = ax.errorbar(mid + 0.6 * (i - 1.5), g[column], yerr=g[sem], marker="o", ms=3, lw=1.2, capsize=2,
+                               label=tag)
+            if "predicted_r" in g and column != "bias_t" and g["predicted_r"].notna().any():
+                ax.plot(mid, g["predicted_r"], ls="--", lw=1, color=line[0].get_color(),
+                        label=f"{tag}: bundle centroid")
         ax.axhline(0, color="0.3", lw=0.6)
         ax.set_title(f"boards: {dist}", fontsize=9)
         ax.set_xlabel("chief-ray zenith (deg)")
@@ -159,9 +166,10 @@ def markdown_bins(bins: pd.DataFrame, mode: str, tags: list, distances: list) ->
         cells = []
         for t, d in cols:
             r = b[(b["tag"] == t) & (b["distance"] == d) & (b["zenith_lo"] == lo)]
+            pred = r["predicted_r"].iloc[0] if len(r) and "predicted_r" in r else np.nan
             cells.append("" if not len(r) else
                          f"{r['bias_r'].iloc[0]:+.3f} +- {r['sem_r'].iloc[0]:.3f} / {r['sd_r'].iloc[0]:.3f} "
-                         f"(n {int(r['n'].iloc[0])})")
+                         f"(n {int(r['n'].iloc[0])})" + ("" if np.isnan(pred) else f" [bundle {pred:+.3f}]"))
         hi = float(b.loc[b["zenith_lo"] == lo, "zenith_hi"].iloc[0])
         lines.append(f"| {lo:g}-{hi:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

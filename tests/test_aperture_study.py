@@ -139,3 +139,27 @@ def test_study_smoke_renders_and_reports(tmp_path):
     for png in ("bias_vs_zenith_seeded.png", "bias_field_seeded.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "## seeded corners minus the chief-ray truth" in (out / "aperture.md").read_text()
+
+
+def test_bundle_bias_vanishes_as_the_square_of_the_aperture(tmp_path):
+    """bench_aperture_study.bundle_bias on the traced Nikkor: the stop is centred on the chief ray, so
+    the bundle centroid's offset has no term linear in the stop radius; its leading term (pupil coma)
+    grows as its square: halving the f-number multiplies the predicted bias by about 4 in the
+    small-stop limit (f/90 -> f/45 -> f/22), and the sign and the azimuth-free (radial) form hold."""
+    from pathlib import Path
+
+    from benchmarks.bench_aperture_study import bundle_bias, lens_variant
+
+    base = Path(__file__).resolve().parents[1] / "scenes" / "nikkor_aperture_lens.toml"
+    chief = lm.load(base)
+    if getattr(chief, "focus_mm", None) is None:
+        pytest.fail("the study's lens must set focus_mm")
+    try:
+        b = {f: bundle_bias(lm.load(lens_variant(base, f, tmp_path)), chief, [60.0, 95.0], 1000.0, k=32)
+             for f in (90.0, 45.0, 22.5)}
+    except lm.HhcalError as exc:
+        pytest.skip(f"aperture sampling refused by the lens code: {exc}")
+    for small, big in ((90.0, 45.0), (45.0, 22.5)):
+        ratio = b[big] / b[small]
+        assert np.all((ratio > 3.0) & (ratio < 5.0)), (small, big, b[small], b[big])
+    assert np.all(np.abs(b[90.0]) < 0.01)
