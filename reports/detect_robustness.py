@@ -216,7 +216,9 @@ def plot(table: pd.DataFrame, path, title: str) -> None:
     a1.set_ylim(0, 1.05)
     for x, n in zip(mid, table["wrong_ids"]):
         if n:
-            a1.annotate(f"{n} wrong", (x, 0.05), ha="center", color="r", fontsize=8)
+            a1.annotate(str(n), (x, 0.05), ha="center", color="r", fontsize=8)
+    if table["wrong_ids"].any():
+        a1.plot([], [], " ", label="red: wrong ids in the bin")
     a1.legend(fontsize=8, loc="lower left")
     a1.set_title(title)
     a2.plot(mid, table["rms_coord"], "o-", label="RMS per coordinate vs truth")
