@@ -2,7 +2,7 @@
 for the X-junction finder (issue 16 parts 1 and 4). A quick, Mitsuba-free companion of
 benchmarks/bench_detect_random.py (the project's robustness sweep).
 
-    .venv/bin/python -m benchmarks.xgrid_random --seeds 0-19 [--label after] [--without-xgrid] [--out DIR]
+    .venv/bin/python -m benchmarks.xgrid_random --seeds 0-19 [--label after] [--xgrid [--without-xgrid]] [--out DIR]
 
 Each seed draws a lens (lens_models.random_lens: ocam, ame or kb, off-centre, affine, 180-270
 degrees) at 640-1100 px and one board (draw_pose: 7-12 x 5-9 squares, nx + ny odd) at a random
@@ -11,8 +11,9 @@ inside the image (every square and its border; drawn again until it is), rendere
 noise 0.01. Every fifth seed instead places the board across the image circle's rim (30-95% of
 its corners visible: it must be rejected or labelled right). Blind detection
 (harness.detect.blind.detect_blind, the valid region measured from the image) runs with this
-tree's FINDERS (run `--label`; `--without-xgrid` adds a run without the xgrid finder; the
-"before" of the issue is this script run in a checkout of the commit before). The truth is read
+tree's FINDERS (run `--label`), with `--xgrid` with the X-junction finder in its place
+(finders.with_xgrid); `--without-xgrid` adds a run without it; the "before" of the issue is this
+script run in a checkout of the commit before). The truth is read
 only here, to score: per zenith bin the visible corners of the wholly visible boards, those found
 with their own id (within 1 px of their truth), wrong ids (farther than 1 px from their own
 truth), RMS per coordinate; seconds per image of findChessboardCornersSB alone and of each run.
@@ -29,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from harness.detect import blind as B
-from harness.detect.finders import FINDERS, search, sb
+from harness.detect.finders import FINDERS, sb, search, with_xgrid
 from harness.detect.images import to_uint8
 from harness.detect.region import measure_valid
 from harness.numpy_render import render_reference
@@ -153,12 +154,13 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0-19")
     ap.add_argument("--out", default="reports/out/xgrid_random")
     ap.add_argument("--label", default="after", help="name of this tree's run (FINDERS as they are)")
-    ap.add_argument("--without-xgrid", action="store_true", help="also run FINDERS without the xgrid finder")
+    ap.add_argument("--xgrid", action="store_true", help="FINDERS with the xgrid finder in its place (finders.with_xgrid)")
+    ap.add_argument("--without-xgrid", action="store_true", help="with --xgrid: also run FINDERS without it")
     a = ap.parse_args(argv)
     lo, _, hi = a.seeds.partition("-")
     seeds = range(int(lo), int(hi or lo) + 1)
-    runs = [(a.label, FINDERS)]
-    if a.without_xgrid:
+    runs = [(a.label, with_xgrid(FINDERS) if a.xgrid else FINDERS)]
+    if a.xgrid and a.without_xgrid:
         runs.insert(0, (a.label + "-without-xgrid", tuple(f for f in FINDERS if f[0] != "xgrid")))
     rows, times = [], {}
     for s in seeds:

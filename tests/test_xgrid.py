@@ -192,8 +192,7 @@ def test_rendered_board_the_earlier_finders_missed_gets_the_truths_ids(monkeypat
     detection with the X-junction finder alone (the valid region measured from the image) returns
     it, and every corner it returns lies within 0.6 px of its own truth (a wrong id would be a
     cell away) and at least 90% of them are there. Measured when this test was written: every
-    finder before it in FINDERS (sb, sb-clahe, sb-x2, classic, classic-x2) and the grow finder
-    miss this board."""
+    finder of FINDERS (sb, sb-clahe, sb-x2, classic, classic-x2, grow) misses this board."""
     from benchmarks.xgrid_random import draw_pose, render_case
     from harness.detect import blind as B
     from harness.detect.finders import search, xgrid_finder
@@ -213,3 +212,13 @@ def test_rendered_board_the_earlier_finders_missed_gets_the_truths_ids(monkeypat
     assert got.sum() >= 0.9 * len(q), res.note
     err = np.linalg.norm(res.uv[got] - q[got], axis=1)
     assert err.max() < 0.6, err.max()
+
+
+def test_no_board_has_a_reason():
+    """An image of noise and one of a lone edge: no board, and the reason says what was seen."""
+    rng = np.random.default_rng(163)
+    noise = rng.normal(128, 20, (120, 160)).clip(0, 255).astype(np.uint8)
+    edge = np.where(np.arange(160)[None, :] < 80, 30, 220).repeat(120, 0).astype(np.uint8)
+    for img in (noise, edge):
+        corners, reason = find_board(img, (7, 5))
+        assert corners is None and reason.startswith("x-junctions:"), reason

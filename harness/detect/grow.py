@@ -208,5 +208,5 @@ def piece_reason(corners: int, span, size) -> str:
         return (f"the largest consistent piece of a chessboard has {corners} corners spanning "
                 f"{a} x {b} of the board's {nx} x {ny}: a partial board (cut by the image's "
                 "edge or circle, or partly hidden), rejected: its ids would be ambiguous")
-    return (f"the grow finder's grid walk went astray ({corners} corners spanning {a} x {b}, "
+    return (f"the grid walk went astray ({corners} corners spanning {a} x {b}, "
             f"more than the board's {nx} x {ny}): ambiguous")
