@@ -18,7 +18,9 @@ so many cases pool into one table.
 checks() gives the issue's checks with their numbers: the whole boards' corners found to 120
 degrees (>= 0.95, pooled over the bins), wrong ids (0), RMS <= 1.5x the median sigma_px in every
 bin that holds at least MIN_RMS_CORNERS correct detections; for ChArUco boards, all visible
-corners (whole and cut boards) found to 125 degrees (>= 0.80).
+corners (whole and cut boards) found to 125 degrees (>= 0.80). The rates pool whole bins, up to the
+last bin edge at or below the limit: 120 degrees for both with 10-degree bins (the 120-130 bin is
+in the table beside them).
 """
 from __future__ import annotations
 
