@@ -212,6 +212,33 @@ def blur_control(out: Path, blur_px: float, quiet: bool) -> Path:
     return study
 
 
+def seeded_refits(study: Path, cfg, quiet) -> Path | None:
+    """The study's models fitted again on its seeded corners (when it fitted blind ones), into
+    study/seeded_fits/: the same corner source for every configuration (outliers rejected as
+    run_study does, under the same judge)."""
+    import calib
+    from calib.fit import pipeline
+    from common.tables import read_corners
+    from harness.pipeline import fit_rejecting_outliers
+
+    src, sdir = study / "corners_seeded.csv", study / "seeded_fits"
+    if not src.is_file():
+        return None
+    if all((sdir / f"{m}.toml").is_file() for m in cfg.models):
+        return sdir
+    sdir.mkdir(parents=True, exist_ok=True)
+    size = tuple(json.loads((study / "summary.json").read_text())["truth"]["image_size"])
+    corners = read_corners(src)
+    order = {m: (cfg.central_order if pipeline(m)[1] is not None else None) for m in cfg.models}
+    fit = lambda m, c: calib.calibrate(c, m, size, order=order[m], **cfg.calib.get(m, {}))  # noqa: E731
+    judge = next((m for m in cfg.models if not lm.model_class(m).central), cfg.models[0])
+    _say(f"{study.name}: {', '.join(cfg.models)} on the seeded corners", quiet)
+    first, kept, _ = fit_rejecting_outliers(lambda c: fit(judge, c), corners, cfg.outlier_sigma)
+    for m in cfg.models:
+        calib.write_result(first if m == judge else fit(m, kept), sdir / f"{m}.toml", force=True)
+    return sdir
+
+
 def model_rows(tag, study: Path, models, chief, zen, curves, fitted_on):
     """Each fitted model against the chief-ray truth: residuals, rays, pupil curve."""
     from benchmarks.bench_nikkor import model_pupil_curve, split_figures
@@ -232,7 +259,7 @@ def model_rows(tag, study: Path, models, chief, zen, curves, fitted_on):
                "ray_p95_field_deg": c.ray.summary()["angle_field_p95_deg"], "field_deg": c.ray.field_deg}
         if not lens.central:
             mc = model_pupil_curve(lens, zen)
-            curves.setdefault(model, {})[tag] = mc
+            curves.setdefault(model, {})[f"{tag} ({fitted_on})"] = mc
             inside = (zen <= row["field_deg"]) & ~np.isnan(mc)
             d = mc[inside] - curves["truth"][inside]
             row["pupil_max_diff_mm"] = float(np.nanmax(np.abs(d))) if inside.any() else np.nan
@@ -264,6 +291,8 @@ def run(argv=None) -> int:
                     help="run only these configurations (chief, f/2.8, ...); the others' finished studies are read")
     ap.add_argument("--blur-control", type=float, nargs="*", default=[], metavar="SIGMA_PX",
                     help="also detect (seeded) the chief-ray render with these Gaussian blurs (no aperture)")
+    ap.add_argument("--refit-seeded", action="store_true",
+                    help="also fit each study's models on its seeded corners (one corner source for all)")
     ap.add_argument("--no-predict", dest="predict", action="store_false",
                     help="leave out the bias the ray bundles' centroids predict (bundle_bias)")
     ap.add_argument("--quiet", action="store_true")
@@ -325,6 +354,10 @@ def run(argv=None) -> int:
         if "failed" not in rec:           # the corners this study's fits used (an --only run may differ)
             fitted_on = (summary.get("study") or {}).get("corners", cfg.corners)
             models += model_rows(tag, study, cfg.models, chief, zen, curves, fitted_on)
+            if a.refit_seeded and fitted_on != "seeded":
+                sdir = seeded_refits(study, cfg, a.quiet)
+                if sdir is not None:
+                    models += model_rows(tag, sdir, cfg.models, chief, zen, curves, "seeded")
         rec.update(seconds=time.perf_counter() - t1, spp=load_scene(study / "dataset" / "scene.toml").render["spp"],
                    truth_csv_vs_chief_max_px=diff, render_s=summary.get("timings", {}).get("render_s"),
                    detector=(summary.get("detector") or {}))
