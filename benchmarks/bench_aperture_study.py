@@ -125,37 +125,11 @@ def study_errors(tag, f_number, study: Path, chief, modes, dist_of):
     return (pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()), diff
 
 
-def bundle_bias(lens, chief, zen_deg, distance_mm, k: int = 64) -> np.ndarray:
-    """The corner bias the aperture's ray bundle predicts (radial, px, + outward), per zenith: for the
-    pixel the chief ray of an object point X (distance_mm away, azimuth 0) lands on, the bundle of
-    that pixel's aperture rays (a k x k grid over the pupil samples, weighted by their radiometric
-    weight) crosses the plane through X normal to the line of sight at a weighted centroid c; the
-    image of a corner at X then sits where the bundle is centred on X, -(project(c) - project(X))
-    to first order. A second path to the bias: ray geometry alone, no render, no detector."""
-    g = (np.arange(k) + 0.5) / k
-    s1, s2 = (a.ravel() for a in np.meshgrid(g, g))
-    out = []
-    for z in np.radians(np.asarray(zen_deg, dtype=np.float64)):
-        n = np.array([np.sin(z), 0.0, np.cos(z)])
-        X = distance_mm * n
-        q, ok = chief.project(X[None])
-        if not ok[0]:
-            out.append(np.nan)
-            continue
-        ox, oy, oz, dx, dy, dz, w = lens.aperture_rays(np.full(s1.size, q[0, 0]), np.full(s1.size, q[0, 1]), s1, s2)
-        o, d, w = np.stack([ox, oy, oz], -1), np.stack([dx, dy, dz], -1), np.asarray(w, dtype=np.float64)
-        keep = (w > 0) & (np.abs(d @ n) > 1e-9)
-        P = o[keep] + (((X - o[keep]) @ n) / (d[keep] @ n))[:, None] * d[keep]
-        c = (w[keep, None] * P).sum(0) / w[keep].sum()
-        qc, okc = chief.project(c[None])
-        r = (q[0] - chief.center) / max(float(np.hypot(*(q[0] - chief.center))), 1e-12)
-        out.append(float(-(qc[0] - q[0]) @ r) if okc[0] else np.nan)
-    return np.array(out)
-
-
 def predicted_bins(configs, chief, scene, focus_mm, bin_deg, quiet) -> pd.DataFrame:
-    """bundle_bias at each zenith bin's middle, per aperture configuration and distance class (its
-    range's middle); "all" at the focus distance."""
+    """reports.aperture.bundle_bias at each zenith bin's middle, per aperture configuration and distance
+    class (its range's middle); "all" at the focus distance."""
+    from reports.aperture import bundle_bias as rep_bundle_bias
+
     rows = []
     mids = np.arange(bin_deg / 2, float(scene.poses["zenith_deg"][1]), bin_deg)
     dists = [(lab, 0.5 * (lo + hi)) for lab, (lo, hi) in zip(_labels(scene, focus_mm), scene.distance_ranges)]
@@ -165,7 +139,7 @@ def predicted_bins(configs, chief, scene, focus_mm, bin_deg, quiet) -> pd.DataFr
         lens = scene.lens_for_render(lm.load(lens_file))
         _say(f"{tag}: bundle centroids at {len(mids)} zeniths x {len(dists)} distances", quiet)
         for lab, dmm in dists + [("all", focus_mm)]:
-            for zm, b in zip(mids, bundle_bias(lens, chief, mids, dmm)):
+            for zm, b in zip(mids, rep_bundle_bias(lens, chief, mids, dmm)):
                 rows.append({"tag": tag, "distance": lab, "zenith_lo": zm - bin_deg / 2, "predicted_r": b})
     return pd.DataFrame(rows, columns=["tag", "distance", "zenith_lo", "predicted_r"])
 

@@ -17,7 +17,7 @@ var(e_r) + var(e_t)). vs_chief: the same corner's error minus its error in the c
 same seed): the aperture's own bias with the detector's common bias taken out.
 
 predicted_r (when the study adds it): the bias the aperture's ray bundle predicts from ray geometry
-alone (bench_aperture_study.bundle_bias), beside the measured one in tables and plots (dashed).
+alone (bundle_bias), beside the measured one in tables and plots (dashed).
 
 Figures: bias against zenith (one panel per distance class, a line per f-number), the bias vector
 field over the image (grid-cell means of (du, dv), arrows scaled), written as PNG beside CSV.
@@ -193,3 +193,31 @@ def decomposition(bins: pd.DataFrame) -> pd.DataFrame:
                          vs_chief_rms=float(np.sqrt(np.sum(d["n_vs_chief"] * d["vs_chief_r"] ** 2) /
                                                     (2 * d["n_vs_chief"].sum()))) if len(d) else np.nan))
     return pd.DataFrame(rows)
+
+
+def bundle_bias(lens, chief, zen_deg, distance_mm, k: int = 64) -> np.ndarray:
+    """The corner bias the aperture's ray bundle predicts (radial, px, + outward), per zenith: for the
+    pixel the chief ray of an object point X (distance_mm away, azimuth 0) lands on, the bundle of
+    that pixel's aperture rays (a k x k grid over the pupil samples, weighted by their radiometric
+    weight) crosses the plane through X normal to the line of sight at a weighted centroid c; the
+    image of a corner at X then sits where the bundle is centred on X, -(project(c) - project(X))
+    to first order. A second path to the bias: ray geometry alone, no render, no detector."""
+    g = (np.arange(k) + 0.5) / k
+    s1, s2 = (a.ravel() for a in np.meshgrid(g, g))
+    out = []
+    for z in np.radians(np.asarray(zen_deg, dtype=np.float64)):
+        n = np.array([np.sin(z), 0.0, np.cos(z)])
+        X = distance_mm * n
+        q, ok = chief.project(X[None])
+        if not ok[0]:
+            out.append(np.nan)
+            continue
+        ox, oy, oz, dx, dy, dz, w = lens.aperture_rays(np.full(s1.size, q[0, 0]), np.full(s1.size, q[0, 1]), s1, s2)
+        o, d, w = np.stack([ox, oy, oz], -1), np.stack([dx, dy, dz], -1), np.asarray(w, dtype=np.float64)
+        keep = (w > 0) & (np.abs(d @ n) > 1e-9)
+        P = o[keep] + (((X - o[keep]) @ n) / (d[keep] @ n))[:, None] * d[keep]
+        c = (w[keep, None] * P).sum(0) / w[keep].sum()
+        qc, okc = chief.project(c[None])
+        r = (q[0] - chief.center) / max(float(np.hypot(*(q[0] - chief.center))), 1e-12)
+        out.append(float(-(qc[0] - q[0]) @ r) if okc[0] else np.nan)
+    return np.array(out)

@@ -142,13 +142,14 @@ def test_study_smoke_renders_and_reports(tmp_path):
 
 
 def test_bundle_bias_vanishes_as_the_square_of_the_aperture(tmp_path):
-    """bench_aperture_study.bundle_bias on the traced Nikkor: the stop is centred on the chief ray, so
+    """reports.aperture.bundle_bias on the traced Nikkor: the stop is centred on the chief ray, so
     the bundle centroid's offset has no term linear in the stop radius; its leading term (pupil coma)
     grows as its square: halving the f-number multiplies the predicted bias by about 4 in the
     small-stop limit (f/90 -> f/45 -> f/22), and the sign and the azimuth-free (radial) form hold."""
     from pathlib import Path
 
-    from benchmarks.bench_aperture_study import bundle_bias, lens_variant
+    from benchmarks.bench_aperture_study import lens_variant
+    from reports.aperture import bundle_bias
 
     base = Path(__file__).resolve().parents[1] / "scenes" / "nikkor_aperture_lens.toml"
     chief = lm.load(base)
