@@ -335,13 +335,17 @@ def _blind_one(ds, pose):
     return D.detect_blind(img, D.scene_board(ds.scene), D.measure_valid(img))
 
 
-def test_a_board_cut_by_the_image_circle_keeps_its_ids(many_boards):
-    """Pose 2 reaches 135.5 degrees: one corner lies past the image circle. Its visible part spans
-    the whole board, so the ids are fixed: every visible corner is found with the truth's id (within
-    0.15 px of it), the one outside is left out and the note says so."""
+@pytest.mark.parametrize("pose", [2, 6])
+def test_a_board_cut_by_the_image_circle_keeps_its_ids(many_boards, pose):
+    """Poses 2 and 6 reach 135.5 and 136.8 degrees: one corner of each lies past the image circle.
+    Their visible part spans the whole board, so the ids are fixed (issue 16: a cut board is labelled
+    when the visible part fixes the ids): every visible corner found is found with the truth's id
+    (within 0.15 px of it), at least 95% of them are found, the one outside is left out and the note
+    says so. (Pose 6 was rejected before the X-junction finder; a board whose visible part does not
+    fix the ids is rejected in tests/test_xgrid.py and the random suite, tests/test_detect_random.py.)"""
     ds = many_boards
-    res = _blind_one(ds, 2)
-    t = ds.truth[ds.truth["pose"] == 2].sort_values("corner")
+    res = _blind_one(ds, pose)
+    t = ds.truth[ds.truth["pose"] == pose].sort_values("corner")
     vis = t["visible"].to_numpy() == 1
     got = np.isfinite(res.uv[:, 0])
     assert res.ok and vis.sum() == 53, (res.reason, vis.sum())
@@ -349,14 +353,6 @@ def test_a_board_cut_by_the_image_circle_keeps_its_ids(many_boards):
     err = np.hypot(*(res.uv[got] - t[["u", "v"]].to_numpy()[got]).T)
     assert err.max() < 0.15, err.max()
     assert "outside the image" in res.note
-
-
-def test_a_partial_board_is_rejected_with_its_reason(many_boards):
-    """Pose 6 crosses the rim at 136.8 degrees; its grid cannot be labelled to the board's span:
-    rejected, with a reason that says what was found, never silently given wrong ids."""
-    res = _blind_one(many_boards, 6)
-    assert not res.ok
-    assert "partial board" in res.reason or "ambiguous" in res.reason, res.reason
 
 
 # --- blind means blind: a data set is detected exactly as its bare images are --------------------

@@ -79,12 +79,9 @@ FINDERS = (
     ("sb-x2", None, upsampled(sb)),
     ("classic", None, classic),
     ("classic-x2", clahe, upsampled(classic)),
+    ("xgrid", None, xgrid_finder),      # X junctions one by one, grid from their own lines (xcorners, xgrid)
     ("grow", None, grow_finder),
 )
-# The X-junction finder's place: after OpenCV's finders, before the grow finder. Not in FINDERS yet:
-# it labels correctly a board that tests/test_detect.py::test_a_partial_board_is_rejected_with_its_reason
-# expects to be rejected (pose 6 of its many_boards scene: 52 of its 53 visible corners within
-# 0.07 px of their truth), and that shared test is to be updated first (see with_xgrid).
 XGRID = ("xgrid", None, xgrid_finder)
 
 
