@@ -57,7 +57,8 @@ from .dataset import DatasetError, sha256, verify_files
 from scenes.scene import Scene, load_scene
 from scenes.poses import corner_visibility, generate_poses
 
-RENDER_VERSION = 1      # bump when a change alters rendered pixels or truth: invalidates caches
+RENDER_VERSION = 2      # bump when a change alters rendered pixels or truth: invalidates caches (2: the aperture
+                        # sampler draws in an ellipse, 17c1df6, which the key of an aperture render did not see)
 MANIFEST = "manifest.json"
 
 
