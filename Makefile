@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 STAMP := .venv/.hhcal-installed
 
-.PHONY: setup test synth-bench nikkor-bench bench-models bench-render bench-detect bench-calib ablation ablation-ci clean
+.PHONY: setup test synth-bench nikkor-bench aperture-study bench-models bench-render bench-detect bench-charuco bench-xgrid bench-calib bench-study bench-aperture ablation ablation-ci clean
 
 setup: $(STAMP)
 
@@ -16,8 +16,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
+# on both cores (pytest-xdist, issue 19): tests sharing a module fixture run in one worker (tests/conftest.py)
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder tests
 
 synth-bench: $(STAMP)
 	.venv/bin/hhcal bench
@@ -35,11 +36,35 @@ bench-models: $(STAMP)
 bench-render: $(STAMP)
 	$(PY) -m benchmarks.bench_render
 
+# issue 16: timings beside findChessboardCornersSB, then the random robustness sweep (random lenses and
+# scenes nothing was tuned on; chessboards, then ChArUco boards)
 bench-detect: $(STAMP)
 	$(PY) -m benchmarks.bench_detect
+	$(PY) -m benchmarks.bench_detect_random --seeds 0 1 2 3 4 5 6 7 8 9 10 11 --boards 8 --spp 16
+	$(PY) -m benchmarks.bench_detect_random --kind charuco --seeds 0 1 2 3 4 5 --boards 4 --spp 16
+
+bench-charuco: $(STAMP)
+	$(PY) -m benchmarks.bench_charuco
+
+# the X-junction finder on 20 random numpy-rendered cases, with and without it in FINDERS
+bench-xgrid: $(STAMP)
+	$(PY) -m benchmarks.xgrid_random --seeds 0-19 --xgrid --without-xgrid
 
 bench-calib: $(STAMP)
 	$(PY) -m benchmarks.bench_calib
+
+# issue 19: the studies' stage seconds (render cached) beside findChessboardCornersSB alone
+bench-study: $(STAMP)
+	$(PY) -m benchmarks.bench_study
+
+# issue 17: aperture against chief-ray sampling, seconds per image and corner noise against spp
+bench-aperture: $(STAMP)
+	$(PY) -m benchmarks.bench_aperture
+
+# issue 17 part 3: the aperture-bias study on the traced Nikkor (scenes/nikkor_aperture.toml; needs
+# ../shared); about 1.5-2 h on 2 cores
+aperture-study: $(STAMP)
+	$(PY) -m benchmarks.bench_aperture_study --out reports/out/aperture --f-numbers 11 5.6 2.8 --blur-control 0.7 --refit-seeded
 
 ablation: $(STAMP)
 	.venv/bin/hhcal ablate --sweep scenes/ablation_default.toml --out reports/out/ablation
