@@ -473,3 +473,28 @@ def test_valid_region_options_and_their_mistakes(tmp_path, rim_set, capsys):
     assert _hhcal(rim_set.path, "--mode", "seeded", "--circle", "1", "1", "5", "--out", tmp_path / "s.csv") == 2
     err = capsys.readouterr().err
     assert "seeded" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "s.csv").exists(), err
+
+
+@pytest.mark.parametrize("cut", ["row", "column", "corner", "none"])
+def test_a_grid_whose_found_corners_do_not_span_the_board_is_rejected(cut):
+    """blind.check_span: a finder's whole grid of which a row or a column lies past the rim, or is
+    no corner (the edge model fits none of it), leaves a block that may be the board turned by 90
+    degrees (the random suite's seed 8, pose 4: 25 wrong ids before this check). Missing a whole
+    row or column: rejected as partial; a single corner or none missing: kept."""
+    from harness.detect.blind import check_span
+    from harness.detect.images import ImageError
+    from scenes.board import Board
+
+    board = Board((6, 7), 50.0)                 # 5 x 6 inner corners: grids are (6, 5)
+    absent = np.zeros((6, 5), bool)
+    if cut == "row":
+        absent[-1] = True
+    elif cut == "column":
+        absent[:, 0] = True
+    elif cut == "corner":
+        absent[0, 0] = True
+    if cut in ("row", "column"):
+        with pytest.raises(ImageError, match="partial board"):
+            check_span(absent, board)
+    else:
+        check_span(absent, board)

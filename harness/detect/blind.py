@@ -42,6 +42,22 @@ def find_grid(img8: np.ndarray, board: Board, finders=FINDERS, valid=None):
     return search(img8, board, finders, valid)
 
 
+def check_span(absent: np.ndarray, board: Board, why: str = "lie past the image's edge or circle") -> None:
+    """The visible corners must span the board (every row and every column has some), else their
+    ids are not fixed: a finder may return a whole grid of which a row or column lies past the
+    image's edge or circle (findChessboardCornersSB extrapolates there) or is no corner at all, and
+    the real block can then be the board turned by 90 degrees (measured: a 5 x 6 board cut by the
+    rim to a 5 x 5 block, given by findChessboardCornersSB with a sixth row on no corner, which the
+    edge model then could not fit, labelled turned: the random suite's seed 8, pose 4). Applied to
+    the corners inside the image, and again to those the edge model kept. ImageError if not."""
+    seen = ~absent
+    rows, cols = int(seen.any(axis=1).sum()), int(seen.any(axis=0).sum())
+    nx, ny = board.inner
+    if rows < ny or cols < nx:
+        raise ImageError(f"the corners found span {cols} x {rows} of the board's {nx} x {ny} (the rest {why}): "
+                         "a partial board, rejected: its ids would be ambiguous")
+
+
 def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     """Find, orient, check and refine the whole board with no prior knowledge of the corners
     (valid: optional (H, W) mask of the pixels that are image, for the finders and the subpixel fit)."""
@@ -54,6 +70,7 @@ def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     try:
         grid, note = orient_grid(img, place_missing(grid), board)
         absent = outside_image(grid, img.shape, valid)
+        check_span(absent, board)
         check_rows(grid)
     except ImageError as exc:
         return empty_result(board, str(exc), name)
@@ -83,4 +100,9 @@ def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
         notes.append(f"{int(wild.sum())} corners dropped: uncertainty above {SIGMA_OUTLIER:g}x the image's median")
     if not fitted.any():
         return empty_result(board, "no corner could be fitted by the edge model", name)
+    try:                                   # the corners kept must still fix the ids (check_span)
+        check_span(~np.isfinite(uv[:, 0]).reshape(grid.shape[:2]), board,
+                   "lie past the image's edge or circle, or the edge model found no corner there")
+    except ImageError as exc:
+        return empty_result(board, str(exc), name)
     return ImageResult(uv, sigma, f"{name}+subpix", "", "; ".join(notes))
