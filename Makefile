@@ -55,7 +55,7 @@ bench-calib: $(STAMP)
 
 # issue 19: the studies' stage seconds (render cached) beside findChessboardCornersSB alone
 bench-study: $(STAMP)
-	$(PY) -m benchmarks.bench_study
+	$(PY) -m benchmarks.bench_study --configs scenes/bench_default.toml scenes/pancam_60.toml
 
 # issue 17: aperture against chief-ray sampling, seconds per image and corner noise against spp
 bench-aperture: $(STAMP)
