@@ -24,7 +24,6 @@ per-image ratios), and how many boards each found. Image reading is not timed. P
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -33,6 +32,7 @@ from pathlib import Path
 import cv2
 
 from common.atomic import atomic_write_text
+from common.jsonfile import write_markdown_and_json
 
 from harness import detect as D
 
@@ -197,8 +197,7 @@ def main(argv=None) -> int:
     rows = [bench_size(s, args.poses, args.reps, out) for s in args.sizes]
     text = table(rows)
     print(text)
-    atomic_write_text(out / "bench_detect.md", text + "\n")
-    atomic_write_text(out / "bench_detect.json", json.dumps(rows, indent=2) + "\n")
+    write_markdown_and_json(out / "bench_detect", text, rows)
     return 0
 
 

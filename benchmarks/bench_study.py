@@ -15,13 +15,12 @@ and the issue's target (synth-bench <= 60 s, pancam_60 <= 180 s). --jobs sets HH
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
-from common.atomic import atomic_write_text
+from common.jsonfile import write_markdown_and_json
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = {"bench_default": 60.0, "pancam_60": 180.0}      # issue 19 part 4, render cached
@@ -90,8 +89,7 @@ def main(argv=None) -> int:
     rows = [bench_config(Path(c), out) for c in args.configs]
     text = table(rows)
     print(text)
-    atomic_write_text(out / "bench_study.md", text + "\n")
-    atomic_write_text(out / "bench_study.json", json.dumps(rows, indent=2) + "\n")
+    write_markdown_and_json(out / "bench_study", text, rows)
     return 0
 
 

@@ -44,3 +44,11 @@ def dumps(obj, strict: bool = False, **kw) -> str:
 def write_json(obj, path, strict: bool = True) -> None:
     """Indented JSON file, written atomically (NaN/inf as null unless strict=False)."""
     atomic_write_text(path, dumps(obj, strict=strict, indent=2) + "\n")
+
+
+def write_markdown_and_json(stem, text: str, obj) -> None:
+    """A benchmark's table as <stem>.md and its rows as <stem>.json, both atomic."""
+    from pathlib import Path
+    stem = Path(stem)
+    atomic_write_text(stem.with_name(stem.name + ".md"), text + "\n")
+    write_json(obj, stem.with_name(stem.name + ".json"), strict=False)
