@@ -29,11 +29,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from common.tables import write_table
 from harness.detect import blind as B
 from harness.detect.finders import FINDERS, sb, search, with_xgrid
 from harness.detect.images import to_uint8
 from harness.detect.region import measure_valid
 from harness.numpy_render import render_reference
+from lens_models import point_zenith_deg
 from lens_models.random_lens import random_lens
 from scenes.board import Board
 
@@ -114,7 +116,7 @@ def run_case(seed: int, runs, out_rows, times):
     lens, board, R, t, P, q, vis = draw_case(seed, cut)
     img = render_case(lens, board, R, t, np.random.default_rng([seed, 0x17]))
     valid = measure_valid(img)
-    zen = np.degrees(np.arccos(P[:, 2] / np.linalg.norm(P, axis=1)))
+    zen = point_zenith_deg(P)
     img8 = to_uint8(img)
     t0 = time.perf_counter()
     sb(img8, board)
@@ -168,9 +170,9 @@ def main(argv=None):
     df = pd.concat(rows, ignore_index=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    df.to_csv(out / "xgrid_random.csv", index=False)
+    write_table(df, out / "xgrid_random.csv")
     b = bins(df)
-    b.to_csv(out / "xgrid_bins.csv", index=False)
+    write_table(b, out / "xgrid_bins.csv")
     print(b.to_string(index=False))
     cut = df[df["cut"]]
     for run, g in cut.groupby("run", sort=False):
@@ -181,9 +183,9 @@ def main(argv=None):
 
 
 def _plot(b, path):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from reports.plots import save
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for run, g in b.groupby("run", sort=False):
         ax.plot(0.5 * (g["zenith_lo"] + g["zenith_hi"]), g["rate"], "o-", label=run)
@@ -192,7 +194,7 @@ def _plot(b, path):
     ax.set_ylim(0, 1.05)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save(fig, path)                     # atomic, as every figure of the project
 
 
 if __name__ == "__main__":
