@@ -10,7 +10,8 @@ wrote (a damaged, truncated or replaced image is refused with its name, never re
 without a board), and every file it opens must be listed.
 
 read_image takes EXR (OpenEXR package: opencv's wheel cannot read EXR) or PNG/JPG (8 or 16
-bit, colour converted to grey), and raises a one-line HhcalError for anything unreadable.
+bit, colour converted to grey), and raises a one-line HhcalError for anything unreadable; an
+RGB EXR (a colour render) reads as the mean of R, G, B, or as one channel (channel="R", ...).
 """
 from __future__ import annotations
 
@@ -32,13 +33,20 @@ class DatasetError(HhcalError):
     """A data set folder or image that cannot be used."""
 
 
-def _read_exr(path: Path) -> np.ndarray:
+def _read_exr(path: Path, channel=None) -> np.ndarray:
     import OpenEXR
 
     try:
         with OpenEXR.File(str(path)) as f:
             ch = f.channels()
-            if "Y" in ch:
+            if channel is not None:         # the OpenEXR package reads R, G, B as one (H, W, 3) "RGB"
+                if channel in ch:
+                    img = np.asarray(ch[channel].pixels, dtype=np.float32)
+                elif "RGB" in ch and channel in "RGB":
+                    img = np.asarray(ch["RGB"].pixels, dtype=np.float32)[..., "RGB".index(channel)]
+                else:
+                    raise DatasetError(f"{path}: no channel {channel} (it has {', '.join(sorted(ch))})")
+            elif "Y" in ch:
                 img = np.asarray(ch["Y"].pixels, dtype=np.float32)
             else:
                 rgb = [k for k in ("R", "G", "B") if k in ch]
@@ -73,13 +81,16 @@ def _read_raster(path: Path) -> np.ndarray:
     return img.astype(np.float32)
 
 
-def read_image(path) -> np.ndarray:
-    """float32 (H, W) grey image in [0, 1] (EXR: linear as stored) from EXR, PNG or JPG."""
+def read_image(path, channel=None) -> np.ndarray:
+    """float32 (H, W) grey image in [0, 1] (EXR: linear as stored) from EXR, PNG or JPG; channel (EXR
+    only): that channel alone (e.g. "R"), None the grey image (Y, else the mean of R, G, B)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: no such image")
     if path.suffix.lower() == ".exr":
-        img = _read_exr(path)
+        img = _read_exr(path, channel)
+    elif channel is not None:
+        raise DatasetError(f"{path}: a channel ({channel}) can only be chosen from an EXR image")
     else:
         img = _read_raster(path)
     if img.size == 0:

@@ -7,10 +7,12 @@ writes into the folder
 
     lens.toml, scene.toml       the truth lens as rendered (image_scale applied) and the scene
     poses.csv                   board -> camera poses (common.tables layout)
-    images/pose_000.exr         linear float render (OpenEXR, one channel Y); pose_000.png 8-bit preview
+    images/pose_000.exr         linear float render (OpenEXR, one channel Y; a colour lens: R, G, B, one pass
+                                per channel, harness/sensor.py); pose_000.png 8-bit preview
     truth.csv                   every corner of every pose: pose, corner, X, Y, Z, u, v, zenith_deg,
                                 rho_px, visible, in_sensor (u, v float64 from lens_models.project;
-                                NaN where the lens cannot see the corner)
+                                NaN where the lens cannot see the corner); a colour lens adds u_R, v_R,
+                                u_G, v_G, u_B, v_B, each channel's own projection (u, v: the d line)
     manifest.json               versions, timings, content hashes, cache key: written LAST
 
 One render writes a folder at a time: it holds .hhcal-render.lock (flock; a second render is
@@ -89,18 +91,21 @@ class BoardRenderer:
         r = scene.render
         self.spp = r["spp"]
         self.lens = lens
-        self.scene = self.mi.load_dict(scene_dict(self.mi, scene.board, hs.sensor_dict(lens, r["spp"], r["sampler"]),
-                                                  r["background"]))
+        self.scenes = [self.mi.load_dict(scene_dict(self.mi, scene.board, hs.sensor_dict(c, r["spp"], r["sampler"]),
+                                                    r["background"])) for _, c in hs.channels(lens)]
+        self.scene = self.scenes[0]
         self.sensor = hs.lens_sensor(self.scene)
 
     def render(self, R, t, seed: int) -> np.ndarray:
         import drjit as dr
 
-        self.sensor.set_pose(R, t)
-        img = self.mi.render(self.scene, seed=int(seed), spp=self.spp)
-        out = np.array(img, dtype=np.float32)[:, :, 0]
+        out = []
+        for sc in self.scenes:          # one pass per channel (a colour lens: R, G, B), the same seed
+            hs.lens_sensor(sc).set_pose(R, t)
+            img = self.mi.render(sc, seed=int(seed), spp=self.spp)
+            out.append(np.array(img, dtype=np.float32)[:, :, 0])
         dr.sync_thread()
-        return out
+        return out[0] if len(out) == 1 else np.stack(out, axis=-1)
 
 
 # --- seeds and image effects -----------------------------------------------------------------
@@ -142,13 +147,15 @@ def apply_effects(img: np.ndarray, render: dict, seed: int, pose: int) -> np.nda
 # --- output files ----------------------------------------------------------------------------
 
 def write_exr(path, img: np.ndarray) -> None:
-    """One-channel (Y) float32 EXR, written synchronously and atomically."""
+    """float32 EXR, one channel (Y) or, for (H, W, 3), R, G, B; written synchronously and atomically."""
     import OpenEXR
 
-    img = np.ascontiguousarray(img, dtype=np.float32)
+    img = np.asarray(img, dtype=np.float32)
+    chans = {"Y": np.ascontiguousarray(img)} if img.ndim == 2 else \
+        {c: np.ascontiguousarray(img[..., k]) for k, c in enumerate("RGB")}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_path(path) as tmp:
-        with OpenEXR.File(header, {"Y": img}) as f:
+        with OpenEXR.File(header, chans) as f:
             f.write(str(tmp))
 
 
@@ -157,6 +164,7 @@ def write_png(path, img: np.ndarray) -> None:
     import cv2
 
     q = np.round(np.clip(img, 0.0, 1.0) * 255.0).astype(np.uint8)
+    q = q if q.ndim == 2 else np.ascontiguousarray(q[..., ::-1])     # RGB -> OpenCV's BGR
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), q):
             raise HhcalError(f"{path}: cannot write PNG")
@@ -183,7 +191,8 @@ def truth_table(lens, scene: Scene, poses: pd.DataFrame) -> pd.DataFrame:
         "pose": np.repeat(poses["pose"].to_numpy(), N), "corner": np.tile(np.arange(N), n),
         "X": X[:, 0], "Y": X[:, 1], "Z": X[:, 2], "u": q[:, 0], "v": q[:, 1],
         "zenith_deg": np.where(valid, ray_zen, geo_zen), "rho_px": np.where(valid, rho, np.nan),
-        "visible": in_sensor.ravel().astype(int), "in_sensor": in_sensor.ravel().astype(int)})
+        "visible": in_sensor.ravel().astype(int), "in_sensor": in_sensor.ravel().astype(int),
+        **{f"{c}_{name}": qc[:, k] for name, (qc, _) in hs.channel_truth(lens, P).items() for k, c in enumerate("uv")}})
 
 
 

@@ -15,6 +15,13 @@ The lens parameters are baked into the kernel as constants; a new lens compiles 
     d = hs.sensor_dict(lens, spp=16)           # a Mitsuba dict entry, with film and sampler
     scene = mi.load_dict({... "sensor": d ...})
     hs.lens_sensor(scene).set_pose(R, t)       # board -> camera, as in poses.csv
+
+Colour (a traced lens with [traced] colour = "rgb", issue 17 part 4): channels(lens) gives one
+lens per image channel, each the same lens traced at that channel's wavelength; the renderer
+(harness/render.py) renders one pass per channel, each through its own sensor and kernel, with
+the same seed (so the channels share their sample positions and differ only by their rays), and
+stacks them into an R, G, B image; channel_truth gives each channel's own projections. Any other
+lens has the one channel "Y", itself.
 """
 from __future__ import annotations
 
@@ -135,6 +142,19 @@ def _make_sensor_class(mi):
 
     _CLASSES[key] = LensSensor
     return LensSensor
+
+
+def channels(lens) -> list:
+    """[(channel name, lens)] of a render: [("Y", lens)], or a colour lens's R, G, B (traced.channel_lenses)."""
+    fn = getattr(lens, "channel_lenses", None)
+    return [("Y", lens)] if fn is None else list(fn())
+
+
+def channel_truth(lens, P) -> dict:
+    """Projections of camera-frame points P (n, 3) through each channel's lens, {name: (q, valid)}; {} when
+    the render has one channel (its truth is the lens's own)."""
+    ch = channels(lens)
+    return {} if len(ch) == 1 else {name: c.project(P) for name, c in ch}
 
 
 def film_dict(size) -> dict:

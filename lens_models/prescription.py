@@ -24,6 +24,10 @@ Extensions (all optional, so the shared file reads as it is):
 - [sensor]: decenter_mm = [dx, dy]; tilt_arcmin = [ax, ay] of the image plane.
 - [draw]: metadata of a tolerance draw (seed, base, ...), kept as it is.
 
+Wavelength (lateral colour, issue 17): at_wavelength(nm) is the same design traced at nm, every
+glass's index from its nd and vd by lens_models/glass.py's rule (None, or the d line: nd as
+given). It is a way of tracing, not part of the file (dumps writes it as a comment only).
+
 Where each row sits (its frame in lens coordinates): placement.py.
 """
 from __future__ import annotations
@@ -35,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import glass
 from .errors import LensFileError, read_text
 from .trace import check_chief_ray
 
@@ -108,6 +113,7 @@ class Prescription:
     draw: dict = field(default_factory=dict)
     path: str | None = field(default=None, compare=False)      # the file it was read from (not the design)
     sha256: str | None = field(default=None, compare=False)    # of that file's text
+    wavelength_nm: float | None = None                         # None: the d line (nd as given)
 
     def __post_init__(self):
         validate(self)
@@ -138,9 +144,16 @@ class Prescription:
         return replace(self, surfaces=surfs, groups=(), sensor_decenter=(0.0, 0.0), sensor_tilt=(0.0, 0.0), draw={},
                        path=None, sha256=None)
 
+    def at_wavelength(self, nm) -> "Prescription":
+        """The same design traced at nm (None or glass.D_NM: the d line, this design as given)."""
+        nm = None if nm is None else glass.check_wavelength(nm)
+        nm = None if nm == glass.D_NM else nm
+        return self if nm == self.wavelength_nm else replace(self, wavelength_nm=nm)
+
     def indices(self) -> tuple[np.ndarray, np.ndarray]:
-        """Refractive index before and after every row."""
-        after = np.array([s.nd for s in self.surfaces])
+        """Refractive index before and after every row (at wavelength_nm)."""
+        w = self.wavelength_nm
+        after = np.array([glass.index(s.nd, s.vd, w, f"surface row {i}") for i, s in enumerate(self.surfaces, 1)])
         before = np.concatenate([[1.0], after[:-1]])
         return before, after
 
@@ -250,6 +263,8 @@ def validate(p: Prescription) -> None:
         raise LensFileError(f"f_number must be positive, got {p.f_number}")
     if p.units != "mm":
         raise LensFileError(f"units must be \"mm\", got {p.units!r}")
+    if p.wavelength_nm is not None:
+        p.indices()                       # every glass must have a vd to disperse
 
 
 # --- parsing -----------------------------------------------------------------------------------
@@ -394,6 +409,8 @@ def dumps(p: Prescription) -> str:
     if p.source:
         out.append(f"source = {_s(p.source)}")
     out.append(f"units = {_s(p.units)}")
+    if p.wavelength_nm is not None:
+        out.append(f"# traced at wavelength_nm = {_f(p.wavelength_nm)} (not read back: Prescription.at_wavelength)")
     if p.f_number is not None:
         out.append(f"f_number = {_f(p.f_number)}")
     if p.full_field_deg is not None:

@@ -221,9 +221,13 @@ class System:
 
     def __init__(self, presc, image_shift_mm: float = 0.0, clip: bool = False, apertures=None):
         """apertures (optional): a clip radius per row, the stop included (None: that row
-        unclipped); given, it replaces the clip rule (aperture sampling, lens_models/aperture.py)."""
+        unclipped); given, it replaces the clip rule (aperture sampling, lens_models/aperture.py).
+        The image plane and the camera frame's origin (the paraxial entrance pupil) are the design's
+        at the d line whatever presc's wavelength (a sensor does not move with the colour)."""
         self.presc = presc
-        self.image_z = presc.paraxial_image_z() + float(image_shift_mm)
+        self._args = (image_shift_mm, clip, None if apertures is None else tuple(apertures))
+        design = presc.at_wavelength(None)
+        self.image_z = design.paraxial_image_z() + float(image_shift_mm)
         fr, (Rs, Ts) = frames(presc, self.image_z)
         before, after = presc.indices()
         self.stop = presc.stop_index
@@ -238,7 +242,12 @@ class System:
         self.sensor = _Surf(0, 0.0, 0.0, (), _tup(Rs), tuple(float(x) for x in Ts), n_img, n_img, None)
         st = self.surfs[self.stop]
         self.stop_surf = st
-        self.z_pupil = presc.entrance_pupil_z()
+        self.z_pupil = design.entrance_pupil_z()
+
+    def at_wavelength(self, nm) -> "System":
+        """This system (image plane, clipping, clear apertures) with its glasses' indices at nm."""
+        presc = self.presc.at_wavelength(nm)
+        return self if presc is self.presc else System(presc, *self._args)
 
     # --- chief rays from the stop centre ----------------------------------------------------
     def stop_ray(self, wx, wy, ops=NUMPY):

@@ -25,6 +25,12 @@ instead of unproject_components; pupil (aperture.PupilSampler, built on first us
 exit pupil of the lens clipped by its derived clear apertures, the stop scaled to f_number, the
 image plane of focus_mm. unproject and project stay the chief ray's whatever the sampling.
 
+Lateral colour (issue 17 part 4): wavelength_nm traces the whole lens (truth and render) at one
+wavelength, each glass's index from its nd and vd (glass.py); colour = "rgb" keeps the truth at
+the d line and renders an R, G, B image whose channels come from channel_lenses(), the same lens
+at each of wavelengths_nm. Every wavelength has the d line's image plane, camera frame (its
+paraxial entrance pupil) and, for aperture sampling, clear apertures.
+
 Elsewhere: the lens file's [traced] table in traced_file.py; the optional render table of a
 decentred lens in traced_render_table.py; the design's physical facts in traced_facts.py.
 """
@@ -45,8 +51,9 @@ from .ops import NUMPY
 from .prescription import Prescription
 from .prescription import load as load_prescription
 from .trace import System, check_chief_ray
-from .traced_file import (SAMPLINGS, TABLE_KEYS, finite, lens_settings, positive, resolve_prescription,
-                          shared_lenses_dir, to_lens_dict)
+from .glass import D_NM
+from .traced_file import (CHANNELS, SAMPLINGS, TABLE_KEYS, colour_settings, finite, lens_settings, positive,
+                          resolve_prescription, shared_lenses_dir, to_lens_dict)
 from .truth_lens import NoParams
 
 _ITER_NUMPY = 10               # full-trace fixed-point steps in double (converges to ~1e-15 mm)
@@ -60,12 +67,17 @@ class TracedModel(NoParams, LensModel):
 
     def __init__(self, image_size, center, max_zenith_deg, prescription, pixel_pitch_mm, image_plane_shift_mm=0.0,
                  sampling="chief", f_number=None, focus_mm=None, clip_semi_diameters=False, name="", fit=None,
-                 check=True, render_table_px=0.0):
+                 check=True, render_table_px=0.0, colour="none", wavelengths_nm=None, wavelength_nm=None):
         super().__init__(image_size, max_zenith_deg, name, fit)
         if isinstance(prescription, (str, Path)):
             prescription = load_prescription(prescription)
         if not isinstance(prescription, Prescription):
             raise LensFileError(f"traced.prescription must be a prescription or its path, got {type(prescription).__name__}")
+        self.colour, self.wavelengths_nm, wl = colour_settings(colour, wavelengths_nm, wavelength_nm)
+        self.wavelength_nm = None if wl == D_NM else wl
+        self._channels = None
+        design = prescription.at_wavelength(None)      # image plane, focus and camera frame: the d line's
+        prescription = prescription.at_wavelength(self.wavelength_nm)
         self.prescription = prescription
         w, h = self.image_size
         self.center = np.array([(w - 1) / 2.0, (h - 1) / 2.0] if center is None else center, dtype=np.float64).reshape(2)
@@ -86,7 +98,7 @@ class TracedModel(NoParams, LensModel):
         shift = finite(image_plane_shift_mm, "traced.image_plane_shift_mm")
         self.image_plane_shift_mm = shift
         if self.focus_mm is not None:
-            shift = prescription.focus_shift(self.focus_mm)
+            shift = design.focus_shift(self.focus_mm)
         self.shift = shift            # the one in force
         check_chief_ray(prescription, self.max_zenith_deg, self.clip)
         self.system = System(prescription, shift, self.clip)
@@ -102,9 +114,10 @@ class TracedModel(NoParams, LensModel):
         """The exit-pupil sampler of this lens (built on first use): clear apertures, the stop
         scaled to f_number, the image plane of focus_mm / image_plane_shift_mm."""
         if self._pupil is None:
-            sysm = aperture.aperture_system(self.prescription, self.shift, self.f_number)
-            nominal = sysm if self.symmetric else aperture.aperture_system(self.prescription.nominal(), self.shift,
-                                                                           self.f_number)
+            design, wl = self.prescription.at_wavelength(None), self.wavelength_nm     # the d line's clear apertures
+            sysm = aperture.aperture_system(design, self.shift, self.f_number).at_wavelength(wl)
+            nominal = sysm if self.symmetric else aperture.aperture_system(design.nominal(), self.shift,
+                                                                           self.f_number).at_wavelength(wl)
             self._pupil = aperture.PupilSampler(sysm, nominal, self._table.rho_max * self.pitch,
                                                 lambda r: self._g(r) * r)
         return self._pupil
@@ -126,6 +139,22 @@ class TracedModel(NoParams, LensModel):
         w = self.w_of_field(np.radians(np.asarray(fields_deg, dtype=np.float64)))
         h, _, _, _ = chief_ray_table.meridional(self.nominal_system, w)
         return self.pupil.illumination(h, n)
+
+    # --- lateral colour ---------------------------------------------------------------------------
+    def at_wavelength(self, nm):
+        """This lens (every setting but colour) traced at nm: its truth and its render that wavelength's."""
+        return TracedModel(self.image_size, self.center, self.max_zenith_deg, self.prescription, self.pitch,
+                           self.image_plane_shift_mm, self.sampling, self.f_number, self.focus_mm, self.clip, self.name,
+                           render_table_px=self.render_table_px, wavelength_nm=nm)
+
+    def channel_lenses(self):
+        """The image channels of a render, [(name, lens)]: [("Y", self)], or with colour = "rgb" R, G, B, each
+        this lens at its wavelength (harness/sensor.py renders one pass per channel)."""
+        if self.colour == "none":
+            return [("Y", self)]
+        if self._channels is None:
+            self._channels = [(c, self.at_wavelength(nm)) for c, nm in zip(CHANNELS, self.wavelengths_nm)]
+        return self._channels
 
     # --- what other code asks of radial lenses (symmetric prescriptions only) -------------------
     def _radial(self, what):
@@ -287,7 +316,11 @@ class TracedModel(NoParams, LensModel):
         s = float(s)
         size, center, name = self._scaled_frame(s)
         return type(self)(size, center, self.max_zenith_deg, self.prescription, self.pitch / s, self.image_plane_shift_mm,
-                          self.sampling, self.f_number, self.focus_mm, self.clip, name, render_table_px=self.render_table_px)
+                          self.sampling, self.f_number, self.focus_mm, self.clip, name, render_table_px=self.render_table_px,
+                          **self._colour_args())
+
+    def _colour_args(self):
+        return {"colour": self.colour, "wavelengths_nm": self.wavelengths_nm, "wavelength_nm": self.wavelength_nm}
 
     # the lens-file schema (SPEC 3.1): the model's own keys
     @classmethod
@@ -334,7 +367,8 @@ def with_prescription(m: TracedModel, presc: Prescription, name=None, max_zenith
     """The same lens file settings with another prescription (e.g. a tolerance draw)."""
     return TracedModel(m.image_size, m.center, m.max_zenith_deg if max_zenith_deg is None else max_zenith_deg, presc,
                        m.pitch, m.image_plane_shift_mm, m.sampling, m.f_number, m.focus_mm, m.clip,
-                       name=m.name if name is None else name, check=check, render_table_px=m.render_table_px)
+                       name=m.name if name is None else name, check=check, render_table_px=m.render_table_px,
+                       **m._colour_args())
 
 
 __all__ = ["TracedModel", "from_lens_dict", "to_lens_dict", "with_prescription", "resolve_prescription", "replace"]

@@ -20,6 +20,14 @@ Lens file ([traced] table; SPEC 3.1's keys plus three this module adds):
     render_table_px = 0.0                   # decentred lenses in a render (Dr.Jit): 0 traces every ray
                                             # in full; > 0 a bicubic table of their corrections with that
                                             # node spacing (4: within 5e-5 px of the full trace)
+    # lateral colour (issue 17 part 4; each glass's index from its nd and vd, lens_models/glass.py):
+    colour = "rgb"                          # an R, G, B render, each channel through its own wavelength's
+                                            # rays; the truth (project, unproject) stays the d line's.
+                                            # Absent or "none": one channel at the d line, as before
+    wavelengths_nm = [656.2725, 587.5618, 486.1327]   # R, G, B (default: the C, d, F lines)
+    wavelength_nm = 656.2725                # instead of colour: one channel, lens and truth at this
+                                            # wavelength (default the d line: nd as given)
+The image plane and the camera frame stay the d line's at every wavelength.
 """
 from __future__ import annotations
 
@@ -28,12 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
+from . import glass
 from .errors import LensFileError
 from .prescription import load as load_prescription
 
 SAMPLINGS = ("chief", "aperture")
+COLOURS = ("none", "rgb")
+CHANNELS = ("R", "G", "B")
 TABLE_KEYS = {"prescription", "prescription_sha256", "pixel_pitch_mm", "image_plane_shift_mm", "sampling", "f_number",
-              "focus_mm", "clip_semi_diameters", "render_table_px"}
+              "focus_mm", "clip_semi_diameters", "render_table_px", "colour", "wavelengths_nm", "wavelength_nm"}
 
 
 def finite(v, what):
@@ -69,6 +80,23 @@ def resolve_prescription(path_text, source: str) -> Path:
     return p.resolve()
 
 
+def colour_settings(colour, wavelengths_nm, wavelength_nm):
+    """(colour, R G B wavelengths or None, single wavelength or None) checked: LensFileError otherwise."""
+    if colour not in COLOURS:
+        raise LensFileError(f"traced.colour must be one of {', '.join(map(repr, COLOURS))}, got {colour!r}")
+    one = None if wavelength_nm is None else glass.check_wavelength(wavelength_nm, "traced.wavelength_nm")
+    if colour == "none":
+        if wavelengths_nm is not None:
+            raise LensFileError("traced.wavelengths_nm needs colour = \"rgb\"")
+        return colour, None, one
+    if one is not None:
+        raise LensFileError("traced.wavelength_nm is for a one-channel lens; with colour = \"rgb\" give wavelengths_nm")
+    wl = glass.RGB_NM if wavelengths_nm is None else wavelengths_nm
+    if not isinstance(wl, (list, tuple)) or len(wl) != len(CHANNELS):
+        raise LensFileError(f"traced.wavelengths_nm must be {len(CHANNELS)} wavelengths (R, G, B), got {wl!r}")
+    return colour, tuple(glass.check_wavelength(x, "traced.wavelengths_nm") for x in wl), None
+
+
 def lens_settings(tab: dict, source: str) -> dict:
     """The [traced] table read into TracedModel's keyword arguments (its prescription loaded and
     checked against the recorded sha256)."""
@@ -93,7 +121,8 @@ def lens_settings(tab: dict, source: str) -> dict:
     return {"prescription": presc, "pixel_pitch_mm": tab["pixel_pitch_mm"],
             "image_plane_shift_mm": tab.get("image_plane_shift_mm", 0.0), "sampling": sampling,
             "f_number": tab.get("f_number"), "focus_mm": tab.get("focus_mm"), "clip_semi_diameters": clip,
-            "render_table_px": tab.get("render_table_px", 0.0)}
+            "render_table_px": tab.get("render_table_px", 0.0), "colour": tab.get("colour", "none"),
+            "wavelengths_nm": tab.get("wavelengths_nm"), "wavelength_nm": tab.get("wavelength_nm")}
 
 
 def to_lens_dict(m) -> dict:
@@ -112,6 +141,11 @@ def to_lens_dict(m) -> dict:
         tab["clip_semi_diameters"] = True
     if m.render_table_px:
         tab["render_table_px"] = m.render_table_px
+    if m.colour != "none":
+        tab["colour"] = m.colour
+        tab["wavelengths_nm"] = list(m.wavelengths_nm)
+    if m.wavelength_nm is not None:
+        tab["wavelength_nm"] = m.wavelength_nm
     return {"center": m.center.tolist(), "traced": tab}
 
 
@@ -123,5 +157,5 @@ def shared_lenses_dir() -> Path:
     return Path(os.environ.get("HHCAL_SHARED", root.parent / "shared")) / "data" / "lenses"
 
 
-__all__ = ["SAMPLINGS", "TABLE_KEYS", "finite", "positive", "resolve_prescription", "lens_settings", "to_lens_dict",
+__all__ = ["SAMPLINGS", "COLOURS", "CHANNELS", "TABLE_KEYS", "colour_settings", "finite", "positive", "resolve_prescription", "lens_settings", "to_lens_dict",
            "shared_lenses_dir"]

@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--circle", nargs=3, type=float, metavar=("CX", "CY", "R"),
                    help="blind: the valid pixels are the disc of radius R px about (CX, CY) (default: measured)")
     p.add_argument("--report-dir", help="data sets: write the per-zenith-bin detector report (CSV + PNG) here")
+    p.add_argument("--channel", choices=("mean", "R", "G", "B"), help="RGB EXR images: detect this channel (default "
+                   "mean, the average of R, G, B; sets HHCAL_DETECT_CHANNEL for the worker processes)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -42,6 +44,10 @@ def run(args) -> int:
     if args.mode != "blind" and (args.mask is not None or args.circle is not None):
         raise DetectError("--mask and --circle give blind detection its valid pixels; seeded mode uses the truth lens's")
     region = region_rule(args.mask, args.circle)
+    if args.channel is not None:
+        import os
+
+        os.environ["HHCAL_DETECT_CHANNEL"] = args.channel
     is_dataset = (d / "scene.toml").is_file() or (d / "truth.csv").is_file()
     if args.board is not None:
         if args.inner is not None or args.square_mm is not None:

@@ -1,5 +1,11 @@
 """Image input for the detector: reading one image, the 8-bit copy the board finders see, the
-folder of images, the board a user names on the command line, and the two errors of detection."""
+folder of images, the board a user names on the command line, and the two errors of detection.
+
+Colour images (an RGB EXR: a render through a traced lens with colour = "rgb", issue 17): the
+detector sees the mean of R, G, B by default (equal weights: each channel is one wavelength of
+equal energy, not a display primary). HHCAL_DETECT_CHANNEL=R, G or B (or `hhcal detect --channel`)
+detects that channel alone; "mean" is the default. An image without the channel asked for is
+left out with its reason."""
 from __future__ import annotations
 
 import math
@@ -11,6 +17,8 @@ from common.errors import HhcalError
 from scenes.board import Board
 
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
+CHANNELS = ("mean", "R", "G", "B")
+CHANNEL_ENV = "HHCAL_DETECT_CHANNEL"
 
 
 class DetectError(HhcalError):
@@ -70,12 +78,25 @@ def image_paths(folder) -> list:
     return paths
 
 
-def read_image(path) -> np.ndarray:
-    """float32 grey image in [0, 1] through harness.dataset.read_image; ImageError with a reason."""
+def detect_channel(channel=None) -> str | None:
+    """The colour channel detection reads (None: the grey image, the mean of R, G, B), from channel or
+    $HHCAL_DETECT_CHANNEL; DetectError for a name that is not one of CHANNELS."""
+    import os
+
+    name = channel if channel is not None else os.environ.get(CHANNEL_ENV, "mean")
+    if name not in CHANNELS:
+        raise DetectError(f"detection channel {name!r} ({CHANNEL_ENV} or --channel): must be one of {', '.join(CHANNELS)}")
+    return None if name == "mean" else name
+
+
+def read_image(path, channel=None) -> np.ndarray:
+    """float32 grey image in [0, 1] through harness.dataset.read_image (an RGB image: the mean of its
+    channels, or the one detect_channel names); ImageError with a reason."""
     from harness.dataset import read_image as dataset_read
 
+    ch = detect_channel(channel)
     try:
-        img = np.asarray(dataset_read(path), dtype=np.float32)
+        img = np.asarray(dataset_read(path, ch), dtype=np.float32)
     except Exception as exc:  # any reader failure is that image's reason, never the run's end
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ImageError(msg.replace(f"{path}: ", "")) from None
