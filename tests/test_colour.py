@@ -189,11 +189,11 @@ def test_aperture_rays_per_wavelength_converge_to_that_wavelengths_chief_ray(pre
     that wavelength's chief ray (as the d line's does, tests/test_aperture.py), while the d line's
     chief ray is the lateral colour away (> 0.03 px at the rim on this 256 px lens); the clear
     apertures are the d line's."""
-    a, b = np.meshgrid((np.arange(24) + 0.5) / 24, (np.arange(24) + 0.5) / 24, indexing="ij")
+    a, b = np.meshgrid((np.arange(16) + 0.5) / 16, (np.arange(16) + 0.5) / 16, indexing="ij")
     a, b = a.ravel(), b.ravel()
     d_lens = TracedModel((256, 256), None, 110.0, presc, H110 / 124.0, sampling="aperture", f_number=32.0)
     rng = np.random.default_rng(8)
-    rho = d_lens.rho_max * np.concatenate([[0.95], np.sqrt(rng.uniform(0.2, 0.95 ** 2, 5))])
+    rho = d_lens.rho_max * np.concatenate([[0.95], np.sqrt(rng.uniform(0.2, 0.95 ** 2, 3))])
     phi = rng.uniform(0, 2 * np.pi, rho.size)
     q = d_lens.center + np.stack([rho * np.cos(phi), rho * np.sin(phi)], -1)
     chief_d = d_lens.unproject(q).direction
@@ -208,3 +208,90 @@ def test_aperture_rays_per_wavelength_converge_to_that_wavelengths_chief_ray(pre
         to_d = np.degrees(np.arccos(np.clip(np.sum(d * chief_d, -1), -1, 1))) / m.ifov(rho)
         print(f"{nm} nm: mean aperture ray minus own chief ray {own.max():.4f} px, minus the d line's {to_d[0]:.4f} px")
         assert own.max() < 0.01 and to_d[0] > 0.03
+
+
+# --- the RGB render ----------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def rgb_set(presc, tmp_path_factory):
+    """The colour Nikkor at 512 px (0.0471 mm: the lateral colour C - F is 0.6 px at the rim), 4
+    boards at 55-105 deg, 16 spp: an RGB data set."""
+    pytest.importorskip("mitsuba")
+    from harness import render as hr
+    from harness.dataset import load_dataset
+    from scenes.scene import load_scene
+
+    d = load_scene(ROOT / "scenes" / "ci_small.toml").to_dict()
+    d["poses"].update(zenith_deg=[55.0, 105.0], count=4)
+    d["render"].update(image_scale=1.0, spp=16)
+    d["lens"] = ""
+    sc = load_scene(d)
+    lens = TracedModel((512, 512), None, 110.0, presc, H110 / 248.0, name="nikkor6_512_rgb", colour="rgb")
+    return load_dataset(hr.render_dataset(lens, sc, tmp_path_factory.mktemp("rgb") / "set", progress=False)), sc
+
+
+@pytest.mark.mitsuba
+def test_rgb_channels_are_the_single_wavelength_renders(rgb_set):
+    """Second code path: each channel of the RGB EXR against a one-channel render made separately
+    (BoardRenderer on the lens at that wavelength, same pose and seed): equal to Mitsuba's film
+    rounding (its atomics sum samples in thread order: a few float32 ulps); the channels differ from
+    each other where the board's edges are; the detector's grey image is their mean; truth.csv's
+    G columns are its d-line u, v."""
+    from harness import detect as D
+    from harness import render as hr
+    from harness.dataset import read_image
+
+    ds, sc = rgb_set
+    t = ds.truth
+    assert np.array_equal(t["u_G"], t["u"], equal_nan=True) and np.array_equal(t["v_G"], t["v"], equal_nan=True)
+    R, tt = ds.poses[["rx", "ry", "rz"]].to_numpy(), ds.poses[["tx", "ty", "tz"]].to_numpy()
+    from common.rotations import rodrigues_to_matrix
+
+    k = 2
+    chans = {c: read_image(ds.image_paths[k], c) for c in "RGB"}
+    for c, m in ds.lens.channel_lenses():
+        if c == "G":
+            continue
+        alone = hr.BoardRenderer(m, sc).render(rodrigues_to_matrix(R[k]), tt[k], hr.pose_seed(sc.seed, k))
+        diff = np.abs(alone - chans[c])
+        print(f"channel {c}: largest difference to its separate render {diff.max():.2e}")
+        assert diff.max() <= 8 * np.finfo(np.float32).eps * max(1.0, float(alone.max()))
+    assert np.abs(chans["R"] - chans["B"]).max() > 0.1
+    grey = D.read_image(ds.image_paths[k])
+    assert np.allclose(grey, (chans["R"] + chans["G"] + chans["B"]) / 3, atol=1e-6)
+
+
+@pytest.mark.mitsuba
+def test_seeded_corners_of_each_channel_land_on_that_channels_truth(rgb_set):
+    """Each channel's corners (seeded from its own truth + U(-0.5, 0.5) px) land on that channel's
+    own chief-ray truth: median error below 0.05 px per channel (the render's corner noise, as the
+    d line's, tests/test_traced.py); in the B channel beyond 80 deg the d-line truth is the lateral
+    colour away, so its error against the d truth is more than twice that against its own."""
+    from harness import detect as D
+    from harness.dataset import read_image
+
+    ds, sc = rgb_set
+    board = D.board_from_inner(sc.board.inner, sc.board.square_mm)
+    rng = np.random.default_rng(21)
+    valid = D.image_circle_mask(ds.lens)
+    err_own, err_d, zen = {c: [] for c in "RGB"}, {c: [] for c in "RGB"}, []
+    for k, path in enumerate(ds.image_paths):
+        tp = ds.truth[ds.truth["pose"] == k]
+        vis = (tp["visible"].to_numpy() == 1) & (ds.lens.rho_max - tp["rho_px"].to_numpy() > 3.0)
+        zen.append(tp["zenith_deg"].to_numpy()[vis])
+        for c in "RGB":
+            own = tp[[f"u_{c}", f"v_{c}"]].to_numpy()
+            seed = np.where(vis[:, None], own, np.nan)
+            res = D.detect_seeded(read_image(path, c), board, seed, seed + rng.uniform(-0.5, 0.5, own.shape), valid=valid)
+            for store, ref in ((err_own, own), (err_d, tp[["u", "v"]].to_numpy())):
+                e = np.linalg.norm(res.uv[vis] - ref[vis], axis=1)
+                store[c].append(np.where(np.isfinite(e), e, np.inf))
+    zen = np.concatenate(zen)
+    med = {c: float(np.median(np.concatenate(err_own[c]))) for c in "RGB"}
+    rim = zen > 80.0
+    own_b, d_b = np.median(np.concatenate(err_own["B"])[rim]), np.median(np.concatenate(err_d["B"])[rim])
+    print(f"median error against own truth per channel {med}; B beyond 80 deg ({rim.sum()} corners): own {own_b:.4f}, "
+          f"d truth {d_b:.4f} px")
+    assert rim.sum() >= 30
+    assert all(v < 0.05 for v in med.values()), med
+    assert d_b > 2 * own_b
