@@ -10,7 +10,10 @@ once per configuration with harness.pipeline.run_study, each into OUT/<tag>/: "c
 file as it is: the chief ray per film sample, the stop's limit) and, for each f-number, the same
 lens with sampling = "aperture" (written to OUT/lenses/). Same poses, same seed. A configuration
 the lens code refuses (today: "aperture" is not implemented yet) is recorded with its reason, and
-the study goes on with the others.
+the study goes on with the others. Every configuration gets both corner sources and fits on the
+config's own (blind), also when its study was run with another one or is read back (--reuse,
+--only): benchmarks/aperture_corners.py detects the missing mode on the study's data set and
+fits the models on it (into OUT/<tag>/<mode>_fits/).
 
 Measured: each detected corner (blind, and seeded beside it) minus the chief-ray truth, computed
 here from the chief-ray lens and the poses (the data set's truth.csv is checked against it), per
@@ -22,7 +25,8 @@ the chief-ray truth (reports.compare: ray error after the frame alignment, resid
 beyond 90 deg) and its fitted pupil curve against the traced entrance pupil (bench_nikkor's
 curves). Written to OUT: aperture.md (tables, the README text), aperture_corners.csv,
 aperture_bins.csv, aperture_models.csv, aperture_decomposition.csv, aperture.json, bias_vs_zenith_<mode>.png,
-aperture_minus_chief_<mode>.png, bias_field_<mode>.png, pupil_<model>.png.
+aperture_minus_chief_<mode>.png, bias_field_<mode>.png, pupil_<model>.png; aperture_summary.md (the
+README table: radial bias at the rim per configuration and mode, each model's ray p95 and pupil error).
 """
 from __future__ import annotations
 
@@ -144,75 +148,6 @@ def predicted_bins(configs, chief, scene, focus_mm, bin_deg, quiet) -> pd.DataFr
     return pd.DataFrame(rows, columns=["tag", "distance", "zenith_lo", "predicted_r"])
 
 
-def blurred_copy(src: Path, dst: Path, blur_px: float) -> Path:
-    """The chief-ray data set src with a Gaussian blur (the render's own blur_px effect) on every image,
-    written as a data set dst (its manifest's hashes those of the new files): a symmetric blur
-    without any aperture, to tell a detector's blur bias from the bundle's own offset."""
-    import shutil
-
-    from harness.dataset import load_dataset, read_image, sha256
-    from harness.render import apply_effects, write_exr, write_png
-
-    ds = load_dataset(src)
-    if (dst / "manifest.json").is_file():
-        return dst
-    (dst / "images").mkdir(parents=True, exist_ok=True)
-    for name in ("lens.toml", "scene.toml", "poses.csv", "truth.csv"):
-        shutil.copyfile(src / name, dst / name)
-    fx = {"blur_px": float(blur_px), "shot_noise": 0.0, "noise": 0.0, "bit_depth": "float"}
-    for path in ds.image_paths:
-        img = apply_effects(read_image(path), fx, 0, 0)
-        write_exr(dst / "images" / path.name, img)
-        write_png(dst / "images" / (path.stem + ".png"), img)
-    man = json.loads((src / "manifest.json").read_text())
-    man["files"] = {f: sha256(dst / f) for f in man["files"]}
-    man["derived"] = {"from": str(src), "blur_px": float(blur_px)}
-    atomic_write_text(dst / "manifest.json", json.dumps(man, indent=2) + "\n")
-    return dst
-
-
-def blur_control(out: Path, blur_px: float, quiet: bool) -> Path:
-    """OUT/chief_blur<s>/: the chief data set blurred, detected seeded (corners_seeded.csv)."""
-    from common.tables import write_table
-    from harness.detect import detect_dataset
-
-    study = out / f"chief_blur{blur_px:g}"
-    if not (study / "corners_seeded.csv").is_file():
-        ds = blurred_copy(out / "chief" / "dataset", study / "dataset", blur_px)
-        _say(f"chief + blur {blur_px:g} px: seeded detection", quiet)
-        corners, report = detect_dataset(ds, mode="seeded")
-        write_table(corners, study / "corners_seeded.csv")
-        write_table(report, study / "detect_seeded_images.csv")
-    return study
-
-
-def seeded_refits(study: Path, cfg, quiet) -> Path | None:
-    """The study's models fitted again on its seeded corners (when it fitted blind ones), into
-    study/seeded_fits/: the same corner source for every configuration (outliers rejected as
-    run_study does, under the same judge)."""
-    import calib
-    from calib.fit import pipeline
-    from common.tables import read_corners
-    from harness.pipeline import fit_rejecting_outliers
-
-    src, sdir = study / "corners_seeded.csv", study / "seeded_fits"
-    if not src.is_file():
-        return None
-    if all((sdir / f"{m}.toml").is_file() for m in cfg.models):
-        return sdir
-    sdir.mkdir(parents=True, exist_ok=True)
-    size = tuple(json.loads((study / "summary.json").read_text())["truth"]["image_size"])
-    corners = read_corners(src)
-    order = {m: (cfg.central_order if pipeline(m)[1] is not None else None) for m in cfg.models}
-    fit = lambda m, c: calib.calibrate(c, m, size, order=order[m], **cfg.calib.get(m, {}))  # noqa: E731
-    judge = next((m for m in cfg.models if not lm.model_class(m).central), cfg.models[0])
-    _say(f"{study.name}: {', '.join(cfg.models)} on the seeded corners", quiet)
-    first, kept, _ = fit_rejecting_outliers(lambda c: fit(judge, c), corners, cfg.outlier_sigma)
-    for m in cfg.models:
-        calib.write_result(first if m == judge else fit(m, kept), sdir / f"{m}.toml", force=True)
-    return sdir
-
-
 def model_rows(tag, study: Path, models, chief, zen, curves, fitted_on):
     """Each fitted model against the chief-ray truth: residuals, rays, pupil curve."""
     from benchmarks.bench_nikkor import model_pupil_curve, split_figures
@@ -245,10 +180,11 @@ def model_rows(tag, study: Path, models, chief, zen, curves, fitted_on):
 
 
 def run(argv=None) -> int:
-    from harness.pipeline import load_config, run_study, scene_dict
-    from scenes.scene import load_scene
+    from benchmarks.aperture_corners import blur_control, complete_detection, fits_on
     from benchmarks.bench_nikkor import plot_pupil, truth_pupil_curve
+    from harness.pipeline import load_config, run_study, scene_dict
     from reports import aperture as rep
+    from scenes.scene import load_scene
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "reports" / "out" / "aperture"))
@@ -266,7 +202,8 @@ def run(argv=None) -> int:
     ap.add_argument("--blur-control", type=float, nargs="*", default=[], metavar="SIGMA_PX",
                     help="also detect (seeded) the chief-ray render with these Gaussian blurs (no aperture)")
     ap.add_argument("--refit-seeded", action="store_true",
-                    help="also fit each study's models on its seeded corners (one corner source for all)")
+                    help="also fit each study's models on its seeded corners (one corner source for all); "
+                         "the config's own source (blind) is fitted in every configuration regardless")
     ap.add_argument("--no-predict", dest="predict", action="store_false",
                     help="leave out the bias the ray bundles' centroids predict (bundle_bias)")
     ap.add_argument("--quiet", action="store_true")
@@ -323,18 +260,27 @@ def run(argv=None) -> int:
         if not (study / "dataset" / "manifest.json").is_file():
             record.append(rec)
             continue
+        rec["detected_here"] = complete_detection(study, modes, a.quiet)     # the modes its study lacked
         e, diff = study_errors(tag, fnum, study, chief, modes, dist_of)
         errors.append(e)
-        if "failed" not in rec:           # the corners this study's fits used (an --only run may differ)
+        if "failed" not in rec:           # the corners this study's fits used (a reused study's may differ)
             fitted_on = (summary.get("study") or {}).get("corners", cfg.corners)
             models += model_rows(tag, study, cfg.models, chief, zen, curves, fitted_on)
-            if a.refit_seeded and fitted_on != "seeded":
-                sdir = seeded_refits(study, cfg, a.quiet)
-                if sdir is not None:
-                    models += model_rows(tag, sdir, cfg.models, chief, zen, curves, "seeded")
+            rec["fits"] = {fitted_on: "study"}
+            for mode in modes:            # the config's corner source always, the others on --refit-seeded
+                if mode != fitted_on and (mode == cfg.corners or a.refit_seeded):
+                    try:
+                        sdir = fits_on(study, cfg, mode, a.quiet)
+                    except lm.HhcalError as exc:      # too few corners found, say: the others still count
+                        rec["fits"][mode] = f"failed: {str(exc).splitlines()[0]}"
+                        _say(f"{tag}: fits on {mode} corners failed: {rec['fits'][mode]}", a.quiet)
+                        continue
+                    if sdir is not None:
+                        models += model_rows(tag, sdir, cfg.models, chief, zen, curves, mode)
+                        rec["fits"][mode] = "refit"
         rec.update(seconds=time.perf_counter() - t1, spp=load_scene(study / "dataset" / "scene.toml").render["spp"],
                    truth_csv_vs_chief_max_px=diff, render_s=summary.get("timings", {}).get("render_s"),
-                   detector=(summary.get("detector") or {}))
+                   detector=(summary.get("detector") or {}), study_timings=summary.get("timings", {}))
         record.append(rec)
         _say(f"{tag}: done in {rec['seconds']:.0f} s", a.quiet)
 
@@ -379,7 +325,9 @@ def run(argv=None) -> int:
             plot_pupil(f"{model} fitted on each configuration", zen, {"truth": curves["truth"], **cv},
                        out / f"pupil_{model}.png")
     dists = ["all"] + sorted(d for d in bins["distance"].unique() if d != "all")
-    md = markdown(record, bins, mdf, modes, tags, dists, cfg, scene)
+    summary_md = rep.markdown_summary(bins, mdf, tags, modes)
+    atomic_write_text(out / "aperture_summary.md", summary_md)
+    md = markdown(record, bins, mdf, modes, tags, dists, cfg, scene, summary_md)
     atomic_write_text(out / "aperture.md", md)
     atomic_write_text(out / "aperture.json", json.dumps({"configurations": record, "modes": modes,
                                                           "seconds": time.perf_counter() - t0},
@@ -390,7 +338,7 @@ def run(argv=None) -> int:
     return 0
 
 
-def markdown(record, bins, mdf, modes, tags, dists, cfg, scene) -> str:
+def markdown(record, bins, mdf, modes, tags, dists, cfg, scene, summary_md="") -> str:
     from reports.aperture import decomposition, markdown_bins
 
     w, h = scene.lens_for_render(lm.load(cfg.lens)).image_size
@@ -407,7 +355,15 @@ def markdown(record, bins, mdf, modes, tags, dists, cfg, scene) -> str:
             state = f"the chief-ray render with a Gaussian blur of {r['blur_px']:g} px, seeded only"
         if "failed" in r:
             state += f"; fits failed: {r['failed']}"
+        for mode, d in (r.get("detected_here") or {}).items():
+            state += f"; {mode} corners detected here (its study had none): {d['corners']} on {d['images_ok']} " \
+                     f"of {d['images']} images, {d['seconds']:.0f} s"
+        if r.get("fits"):
+            state += "; fits on " + ", ".join(f"{m} corners ({how})" for m, how in r["fits"].items())
         L.append(f"- {r['tag']}: {state}")
+    if summary_md:
+        L += ["", "## Summary: radial bias at the rim per corner source, each model against the chief-ray truth", "",
+              summary_md.rstrip("\n")]
     dec = decomposition(bins)
     L += ["", "## Detection error: bias (bin means per distance class and 10-deg zenith bin) and spread, RMS per "
           "coordinate (px); vs_chief: the radial aperture part (corner minus its chief-render error, bin means)", "",

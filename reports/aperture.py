@@ -221,3 +221,38 @@ def bundle_bias(lens, chief, zen_deg, distance_mm, k: int = 64) -> np.ndarray:
         r = (q[0] - chief.center) / max(float(np.hypot(*(q[0] - chief.center))), 1e-12)
         out.append(float(-(qc[0] - q[0]) @ r) if okc[0] else np.nan)
     return np.array(out)
+
+
+def markdown_summary(bins: pd.DataFrame, models: pd.DataFrame, tags: list, modes: list, zenith_lo: float = 100.0) -> str:
+    """The README table: a column per configuration; the radial bias (mean e_r +- its standard error,
+    all boards) in the zenith bin from zenith_lo per detection mode, then per model and corner source
+    the residual inside / beyond 90 deg, the ray error p95 over the calibrated field and (non-central
+    models) the fitted pupil curve's largest error against the traced pupil."""
+    def fmt(v, spec):
+        return "" if v is None or (isinstance(v, float) and np.isnan(v)) else format(v, spec)
+
+    lines = ["| | " + " | ".join(tags) + " |", "|---|" + "---|" * len(tags)]
+    b = bins[(bins["distance"] == "all") & (bins["zenith_lo"] == zenith_lo)]
+    hi = zenith_lo + (float(b["zenith_hi"].iloc[0] - b["zenith_lo"].iloc[0]) if len(b) else 10.0)
+    for mode in modes:
+        cells = []
+        for t in tags:
+            r = b[(b["tag"] == t) & (b["mode"] == mode)]
+            cells.append("" if not len(r) else f"{r['bias_r'].iloc[0]:+.3f} +- {fmt(r['sem_r'].iloc[0], '.3f')} "
+                                               f"(n {int(r['n'].iloc[0])})")
+        lines.append(f"| {mode}: radial bias {zenith_lo:g}-{hi:g} deg, px | " + " | ".join(cells) + " |")
+    if not len(models) or "corners" not in models:
+        return "\n".join(lines) + "\n"
+    m = models.dropna(subset=["corners"])
+    rows = [("residual inside / beyond 90 deg, px", lambda r: f"{fmt(r.get('rms_coord_in90_px'), '.3f')} / "
+             f"{fmt(r.get('rms_coord_out90_px'), '.3f')}"),
+            ("ray p95 in the field, deg", lambda r: fmt(r.get("ray_p95_field_deg"), ".3g")),
+            ("pupil curve, largest error, mm", lambda r: fmt(r.get("pupil_max_diff_mm"), ".2f"))]
+    for model in m["model"].unique():
+        for src in [s for s in modes if s in set(m["corners"])]:
+            g = m[(m["model"] == model) & (m["corners"] == src)]
+            for label, cell in rows:
+                vals = [cell(g[g["tag"] == t].iloc[0].to_dict()) if (g["tag"] == t).any() else "" for t in tags]
+                if any(v.strip(" /") for v in vals):
+                    lines.append(f"| {model} on {src} corners: {label} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"

@@ -8,7 +8,9 @@ their chi-square bands; the corner-by-corner difference from a "chief" set with 
 bias must give back b alone."""
 from __future__ import annotations
 
+import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -100,9 +102,10 @@ def test_minus_chief_removes_the_detectors_common_bias(rng):
 
 
 @pytest.mark.slow
-def test_study_smoke_renders_and_reports(tmp_path):
+def test_study_smoke_renders_and_reports(tmp_path, rng):
     """The study end to end at 256 px (2 lines of sight, 4 spp, ocam, seeded): chief-ray render and
-    one aperture render (f/11; recorded as refused where the lens code refuses aperture sampling)."""
+    one aperture render (f/11; recorded as refused where the lens code refuses aperture sampling);
+    then read back with blind corners, which those studies lack (benchmarks/aperture_corners.py)."""
     from benchmarks.bench_aperture_study import run
     from common.tables import board_to_camera, read_corners, read_poses
 
@@ -140,14 +143,51 @@ def test_study_smoke_renders_and_reports(tmp_path):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "## seeded corners minus the chief-ray truth" in (out / "aperture.md").read_text()
 
+    # a study's missing corner source, detected afresh on its data set, is the one run_study wrote
+    # (same detector, same data set, deterministic); the models fitted on it by fits_on are run_study's
+    # own fits (same corners, same outlier rule): a second path to both
+    from benchmarks.aperture_corners import complete_detection, fits_on
+    from harness.pipeline import load_config
+
+    seeded_before = (study / "corners_seeded.csv").read_bytes()
+    (study / "corners_seeded.csv").unlink()
+    assert set(complete_detection(study, ["seeded", "seeded"], quiet=True)) == {"seeded"}
+    assert (study / "corners_seeded.csv").read_bytes() == seeded_before
+    assert complete_detection(study, ["seeded"], quiet=True) == {}
+    cfg = load_config(Path(__file__).resolve().parents[1] / "scenes" / "nikkor_aperture.toml")
+    cfg = dataclasses.replace(cfg, models=("ocam",))
+    sdir = fits_on(study, cfg, "seeded", quiet=True)
+    mine, theirs = lm.load(sdir / "ocam.toml"), lm.load(study / "ocam.toml")
+    rays = rng.normal(size=(200, 3)) * [1, 1, 0.3] + [0, 0, 1]
+    (q1, ok1), (q2, ok2) = mine.project(rays), theirs.project(rays)
+    assert ok1.sum() > 100 and np.array_equal(ok1, ok2) and np.abs(q1[ok1] - q2[ok2]).max() < 1e-6
+    assert fits_on(study, cfg, "blind", quiet=True) is None          # no blind corners yet: nothing to fit
+
+    # read back with the config's own corner source (blind), which the study lacks: detected on its
+    # data set and its models fitted on them (or the failure recorded); the seeded corners stay
+    assert run(["--out", str(out), "--image-scale", "0.25", "--lines", "2", "--chief-spp", "4", "--f-numbers",
+                "--models", "ocam", "--reuse", "--quiet"]) == 0
+    rec = {r["tag"]: r for r in json.loads((out / "aperture.json").read_text())["configurations"]}["chief"]
+    assert (study / "corners_seeded.csv").read_bytes() == seeded_before and set(rec["detected_here"]) == {"blind"}
+    corners = pd.read_csv(out / "aperture_corners.csv")
+    blind = corners[(corners["tag"] == "chief") & (corners["mode"] == "blind")]
+    assert len(blind) == rec["detected_here"]["blind"]["corners"] == len(read_corners(study / "corners_blind.csv"))
+    assert len(blind) > 0 and np.hypot(blind["du"], blind["dv"]).max() < 2.0      # the truth's ids
+    models = pd.read_csv(out / "aperture_models.csv")
+    fitted = set(models.loc[models["error"].isna() if "error" in models else models.index, "corners"])
+    assert rec["fits"]["seeded"] == "study"
+    if rec["fits"]["blind"] == "refit":
+        assert fitted == {"seeded", "blind"} and (study / "blind_fits" / "ocam.toml").is_file()
+    else:                             # at 256 px few boards are found blind: too few views to fit
+        assert rec["fits"]["blind"].startswith("failed: ") and fitted == {"seeded"}
+    assert "| blind: radial bias 100-110 deg, px |" in (out / "aperture_summary.md").read_text()
+
 
 def test_bundle_bias_vanishes_as_the_square_of_the_aperture(tmp_path):
     """reports.aperture.bundle_bias on the traced Nikkor: the stop is centred on the chief ray, so
     the bundle centroid's offset has no term linear in the stop radius; its leading term (pupil coma)
     grows as its square: halving the f-number multiplies the predicted bias by about 4 in the
     small-stop limit (f/90 -> f/45 -> f/22), and the sign and the azimuth-free (radial) form hold."""
-    from pathlib import Path
-
     from benchmarks.bench_aperture_study import lens_variant
     from reports.aperture import bundle_bias
 
