@@ -1,6 +1,14 @@
 """The command line end to end (SPEC 8, README "The stages, each on its own"): every subcommand and
-its options run through the installed `hhcal` console script in a subprocess, on one tiny rendered
-data set (pancam_like at 256 px, 6 poses, 4 spp) shared by the module.
+its options, on one tiny rendered data set (pancam_like at 256 px, 6 poses, 4 spp) shared by the module.
+
+The commands run through harness.cli.main, the installed `hhcal` console script's entry point, in this
+process with its file descriptors 1 and 2 captured (so whatever a library prints there is seen as a
+subprocess's stdout and stderr would be), in the folder the command is given, an uncaught exception
+counted as Python's exit status 1 with its traceback on stderr: each command's exit status, output
+and files are what the console script gives. A process start costs about 1.5 CPU-s (imports) and
+showed nothing more, so only the console script's own part runs in subprocesses: a success with its
+stdout (test_lens_scales_and_writes_as_spec_3_says), one bad input (bad_runs: SUBPROCESS_CASES) and
+argparse's errors (test_a_bad_option_is_exit_2_and_writes_nothing).
 
 Success: exit 0 and the files and keys promised, checked against independent computations (the
 residuals file recomputed from the written lens and poses with cv2.Rodrigues, n_params counted from
@@ -9,14 +17,16 @@ stderr, nothing written.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
-from concurrent.futures import ThreadPoolExecutor
+import traceback
 from pathlib import Path
 
 import cv2
@@ -69,8 +79,9 @@ PINHOLE_SCENE = TINY_SCENE.replace('name = "cli_tiny"', 'name = "cli_pinhole"').
     'distance_mm = [500.0, 800.0]', 'distance_mm = [1600.0, 2400.0]').replace('count = 6', 'count = 5')
 
 
-def hhcal(*args, cwd=None, check=True):
-    """Run `hhcal ARGS`; (returncode, stdout, stderr, wall seconds)."""
+def hhcal_process(*args, cwd=None, check=True):
+    """Run `hhcal ARGS` through the installed console script in a subprocess; (returncode, stdout,
+    stderr, wall seconds)."""
     if not HHCAL.is_file():
         pytest.fail(f"console script not installed at {HHCAL} (pip install -e .)")
     t0 = time.perf_counter()
@@ -82,10 +93,65 @@ def hhcal(*args, cwd=None, check=True):
     return p.returncode, p.stdout, p.stderr, wall
 
 
+@contextlib.contextmanager
+def _fds_captured():
+    """File descriptors 1 and 2 (and sys.stdout, sys.stderr on them) into two files; yields a dict
+    that holds their text ("out", "err") once the block ends."""
+    got = {}
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved, streams = (os.dup(1), os.dup(2)), (sys.stdout, sys.stderr)
+    with tempfile.TemporaryFile() as fo, tempfile.TemporaryFile() as fe:
+        os.dup2(fo.fileno(), 1)
+        os.dup2(fe.fileno(), 2)
+        sys.stdout = open(1, "w", closefd=False)
+        sys.stderr = open(2, "w", closefd=False)
+        try:
+            yield got
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            sys.stdout, sys.stderr = streams
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            for key, f in (("out", fo), ("err", fe)):
+                f.seek(0)
+                got[key] = f.read().decode(errors="replace")
+
+
+def hhcal(*args, cwd=None, check=True):
+    """Run `hhcal ARGS` as the console script does (sys.exit(harness.cli.main(ARGS))), in this process,
+    in folder cwd; (returncode, stdout, stderr, wall seconds), an uncaught exception being exit status 1
+    with its traceback on stderr, as Python's."""
+    from harness.cli import main
+
+    here = os.getcwd()
+    t0 = time.perf_counter()
+    with _fds_captured() as got:
+        try:
+            if cwd is not None:
+                os.chdir(cwd)
+            rc = main([str(a) for a in args])
+        except SystemExit as exc:
+            rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+            if not isinstance(exc.code, (int, type(None))):
+                print(exc.code, file=sys.stderr)
+        except Exception:                       # noqa: BLE001 - what the process would print and exit with
+            traceback.print_exc()
+            rc = 1
+        finally:
+            os.chdir(here)
+    wall = time.perf_counter() - t0
+    if check and rc != 0:
+        pytest.fail(f"hhcal {' '.join(map(str, args))} exited {rc}:\n{got['err'][-3000:]}")
+    return rc, got["out"], got["err"], wall
+
+
 def hhcal_many(jobs):
-    """Run [(args, cwd)] concurrently, one per core: [(returncode, stdout, stderr, wall seconds)]."""
-    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
-        return list(pool.map(lambda job: hhcal(*job[0], cwd=job[1], check=False), jobs))
+    """Run [(args, cwd)] one after the other: [(returncode, stdout, stderr, wall seconds)]."""
+    return [hhcal(*args, cwd=cwd, check=False) for args, cwd in jobs]
 
 
 def listing(d: Path) -> dict:
@@ -147,7 +213,7 @@ def pinhole_corners(work):
 
 @pytest.fixture(scope="module")
 def calibrations(work, blind, pinhole_corners):
-    """Every calibrate run (concurrently): name -> (result toml, wall seconds of the process, corners table)."""
+    """Every calibrate run: name -> (result toml, wall seconds of the command, corners table)."""
     jobs, out = [], {}
     for name, (extra, _) in CALIBRATIONS.items():
         corners = pinhole_corners if name == "pinhole" else blind
@@ -166,7 +232,7 @@ def calibrations(work, blind, pinhole_corners):
 
 def test_lens_scales_and_writes_as_spec_3_says(work):
     out = work / "lens_scaled.toml"
-    _, stdout, _, _ = hhcal("lens", "pancam_like", "--scale", "0.125", "--out", out)
+    _, stdout, _, _ = hhcal_process("lens", "pancam_like", "--scale", "0.125", "--out", out)   # the console script
     assert "ame" in stdout and "256x256" in stdout and f"wrote {out}" in stdout
     base = tomllib.loads((ROOT / "lens_models" / "data" / "pancam_like.toml").read_text())   # the shipped file
     d = tomllib.loads(out.read_text())
@@ -329,7 +395,7 @@ def test_calibrate_writes_lens_fit_poses_and_residuals_that_agree(calibrations, 
     assert set(d["fit"]["std"]) and len(d["fit"]["std"]) == n_intr
     assert all(v > 0 and math.isfinite(v) for v in d["fit"]["std"].values())
     assert isinstance(f["iterations"], int) and f["iterations"] >= 1
-    assert 0 < f["seconds"] < wall            # measured inside the process the test timed
+    assert 0 < f["seconds"] < wall            # measured inside the command the test timed
     if name == "ame":
         assert {"rho_s", "rho_s_curve", "pupil", "nested", "verdict"} <= set(f)
         assert f["nested"]["available"] is True and 0 <= f["nested"]["p_value"] <= 1
@@ -450,12 +516,14 @@ BAD = {
     "bench: unknown config key": ["bench", "--config", "bad_cfg.toml", "--out", "bench_bad"],
     "ablate: unknown sweep key": ["ablate", "--sweep", "bad_sweep.toml", "--out", "ablate_bad"],
 }
+SUBPROCESS_CASES = {"calibrate: no such corners file"}     # through the console script too (module docstring)
 
 
 @pytest.fixture(scope="module")
 def bad_runs(tmp_path_factory, work, blind, calibrations):
-    """Every bad-input case, each in a folder of its own, run concurrently: case -> (args, rc, stderr,
-    the folder's listing before and after)."""
+    """Every bad-input case, each in a folder of its own (those of SUBPROCESS_CASES through the console
+    script in a subprocess, the others through main in this process): case -> (args, rc, stderr, the
+    folder's listing before and after)."""
     subst = {"blind": blind, "scene": work / "tiny.toml", "ame": calibrations["ame"][0]}
     jobs, dirs = [], []
     for k, case in enumerate(BAD):
@@ -467,7 +535,8 @@ def bad_runs(tmp_path_factory, work, blind, calibrations):
         (d / "empty_dir").mkdir()
         jobs.append(([str(a).format(**subst) for a in BAD[case]], d))
         dirs.append((d, listing(d)))
-    results = hhcal_many(jobs)
+    results = [(hhcal_process if case in SUBPROCESS_CASES else hhcal)(*args, cwd=d, check=False)
+               for case, (args, d) in zip(BAD, jobs)]
     return {case: (args, rc, stderr, before, listing(d))
             for case, (args, _), (rc, _, stderr, _), (d, before) in zip(BAD, jobs, results, dirs)}
 
@@ -484,10 +553,11 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(bad_runs, case):
 
 def test_a_bad_option_is_exit_2_and_writes_nothing(tmp_path):
     """argparse's own errors: exit 2 and one line (argparse's default prints its usage block above it)."""
-    rc, _, stderr, _ = hhcal("calibrate", "x.csv", "--model", "nope", "--image-size", 1, 1, cwd=tmp_path, check=False)
+    rc, _, stderr, _ = hhcal_process("calibrate", "x.csv", "--model", "nope", "--image-size", 1, 1, cwd=tmp_path,
+                                     check=False)
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("hhcal calibrate: error:") and "invalid choice" in lines[0]
-    rc, _, stderr, _ = hhcal(cwd=tmp_path, check=False)          # no subcommand at all
+    rc, _, stderr, _ = hhcal_process(cwd=tmp_path, check=False)          # no subcommand at all
     assert rc == 2 and len(stderr.strip().splitlines()) == 1 and "required" in stderr
     assert "Traceback" not in stderr
     assert not list(tmp_path.iterdir())
