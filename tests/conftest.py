@@ -9,11 +9,22 @@ SHARED = Path(os.environ.get("HHCAL_SHARED", ROOT.parent / "shared"))
 
 # Under pytest-xdist (`-n 2 --dist loadgroup --no-loadscope-reorder`, README): a test that uses a
 # module-scoped fixture of its file (a render, a detection, a study) runs in one worker with the rest of
-# its file, so that fixture is computed once; every other test is handed out on its own. Files holding
-# minutes of such work go first (measured, README's test profile), so that no worker is left alone on
-# a long file at the end. Only grouping and order change, never a test.
-FIRST = ("test_gates.py", "test_detect.py", "test_cli.py", "test_traced.py", "test_calib_real.py",
+# its file, so that fixture is computed once; the tests that read the real image sets' detections
+# (real_sets below: tests/test_detect.py and tests/test_calib_real.py) run in one worker together, so
+# those are made once per run; every other test is handed out on its own. Files holding minutes of such
+# work go first (measured, README's test profile), so that no worker is left alone on a long file at the
+# end. Only grouping and order change, never a test.
+FIRST = ("test_gates.py", "test_detect.py", "test_calib_real.py", "test_cli.py", "test_traced.py",
          "test_ablate.py", "test_render.py")
+REAL_GROUP = "real_sets"
+
+# Under pytest-xdist both cores are already busy with one test each: a data set's images are detected
+# in this process (batch.default_jobs), not in two more worker processes of their own, each of which
+# costs about 2 CPU-s to start (measured: 4 real images, 3.8 CPU-s serially against 7.5 in 2 workers).
+# Serial and parallel detection give identical tables (tests/test_detect_parallel.py, which sets its
+# jobs itself). An explicit HHCAL_DETECT_JOBS is left as it is.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("HHCAL_DETECT_JOBS", "1")
 
 
 def _uses_module_fixture(item) -> bool:
@@ -28,7 +39,9 @@ def pytest_collection_modifyitems(config, items):
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
     for it in items:
-        if _uses_module_fixture(it):
+        if "real_sets" in getattr(it, "fixturenames", ()):
+            it.add_marker(pytest.mark.xdist_group(REAL_GROUP))
+        elif _uses_module_fixture(it):
             it.add_marker(pytest.mark.xdist_group(Path(str(it.fspath)).name))
     rank = {name: k for k, name in enumerate(FIRST)}
     items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(FIRST)))   # stable: order in a file kept
@@ -84,3 +97,34 @@ def render_cache(tmp_path_factory):
     root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "render-cache"
     root.mkdir(exist_ok=True)
     return root
+
+
+# The real image sets of ../shared/data/ocamcalib (its README: squares of 32.5 mm, 117 mm; the 190-degree
+# set's 30 mm as the tests have always used): inner corners counted from the images, square size.
+REAL_BOARDS = {"Fisheye1_": ((8, 6), 32.5), "Fisheye2_": ((8, 6), 117.0), "Fisheye190deg": ((7, 6), 30.0)}
+
+
+def real_paths(shared, prefix):
+    """A real set's images in their numbered order (Fisheye1_2 before Fisheye1_10)."""
+    import re
+
+    d = shared / "data" / "ocamcalib"
+    paths = sorted(d.glob(f"{prefix}*.jpg"), key=lambda p: int(re.findall(r"(\d+)\.jpg$", p.name)[0]))
+    assert paths, f"no {prefix} images in {d}"
+    return paths
+
+
+@pytest.fixture(scope="session")
+def real_sets(shared):
+    """prefix -> (paths, corners, per-image report): every real set detected blind once per run, as
+    `hhcal detect` does (harness.detect.detect_images with the board's inner corners and squares), read
+    by tests/test_detect.py (the detector's checks) and tests/test_calib_real.py (the calibrations):
+    the same call both made on their own before. The tests using it share one xdist group. Tests must
+    not change the tables (they are shared): copy first."""
+    from harness.detect import detect_images
+
+    out = {}
+    for prefix, (inner, square_mm) in REAL_BOARDS.items():
+        paths = real_paths(shared, prefix)
+        out[prefix] = (paths,) + tuple(detect_images(paths, inner=inner, square_mm=square_mm))
+    return out

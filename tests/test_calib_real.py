@@ -12,16 +12,17 @@ import lens_models as lm
 from calib.gauge import gauge_fixed
 from calib.synthetic import synthetic_set
 from common.tables import board_to_camera
-from harness.detect import detect_images
 from lens_models.examples import example_lens
+from tests.conftest import REAL_BOARDS
 
 pytestmark = pytest.mark.slow
 
 
-def _detect(shared, prefix, inner, square_mm):
-    paths = sorted((shared / "data" / "ocamcalib").glob(f"{prefix}*.jpg"))
-    corners, _ = detect_images(paths, inner=inner, square_mm=square_mm)
-    return corners
+def _detect(real_sets, prefix, inner, square_mm):
+    """A real set's corners from `hhcal detect` (conftest.real_sets: detected blind once per run with
+    these inner corners and squares, the same tables tests/test_detect.py checks)."""
+    assert REAL_BOARDS[prefix] == (inner, square_mm)
+    return real_sets[prefix][1]
 
 
 def _peer_lens(shared, size):
@@ -43,8 +44,8 @@ def _per_image_mean(res):
 
 
 @pytest.fixture(scope="module")
-def fisheye1(shared):
-    return _detect(shared, "Fisheye1_", (8, 6), 32.5)
+def fisheye1(real_sets):
+    return _detect(real_sets, "Fisheye1_", (8, 6), 32.5)
 
 
 def test_fisheye1_central_fit_converges_and_is_optimal_against_the_peer(shared, fisheye1):
@@ -129,8 +130,8 @@ def test_board_affine_recovers_a_sheared_target_exactly():
     assert rel.max() < 1e-6, res.lens.param_names[int(np.argmax(rel))]
 
 
-def test_fisheye2_central_fit(shared):
-    corners = _detect(shared, "Fisheye2_", (8, 6), 117.0)
+def test_fisheye2_central_fit(real_sets):
+    corners = _detect(real_sets, "Fisheye2_", (8, 6), 117.0)
     res = calib.calibrate(corners, "ocam", (748, 480))
     print(f"\nFisheye2: {corners['pose'].nunique()} views, rms {res.fit['rms_point']:.4f} px per point, "
           f"{_per_image_mean(res.residuals):.4f} mean per image")
@@ -141,9 +142,9 @@ def test_fisheye2_central_fit(shared):
 # --- Fisheye190deg: 8 views of a 7 x 6 board through a lens of about 190 degrees -------------------
 
 @pytest.fixture(scope="module")
-def fisheye190(shared):
-    paths = sorted((shared / "data" / "ocamcalib").glob("Fisheye190deg*.jpg"))
-    corners, _ = detect_images(paths, inner=(7, 6), square_mm=30.0)
+def fisheye190(real_sets):
+    paths = real_sets["Fisheye190deg"][0]
+    corners = _detect(real_sets, "Fisheye190deg", (7, 6), 30.0)
     return paths, corners, calib.calibrate(corners, "ocam", (752, 480))
 
 

@@ -18,7 +18,6 @@ data set gives the same corners as its bare images (the rim scene below).
 """
 from __future__ import annotations
 
-import re
 import shutil
 import subprocess
 import sys
@@ -31,6 +30,7 @@ import pytest
 from harness import detect as D
 from benchmarks.bench_detect import accuracy_scene
 from harness.detect.report import matched, zenith_report
+from tests.conftest import REAL_BOARDS, real_paths
 
 REAL_SETS = {  # prefix: (inner corners counted from the images, images, required detections: every
     "Fisheye1_": ((8, 6), 15, 15),      # image shows its whole board, and issue 16 asks for all of them)
@@ -38,21 +38,17 @@ REAL_SETS = {  # prefix: (inner corners counted from the images, images, require
     "Fisheye190deg": ((7, 6), 8, 8),
 }
 
+
 def _real_paths(shared, prefix):
-    d = shared / "data" / "ocamcalib"
-    paths = sorted(d.glob(f"{prefix}*.jpg"), key=lambda p: int(re.findall(r"(\d+)\.jpg$", p.name)[0]))
-    assert paths, f"no {prefix} images in {d}"
-    return paths
+    return real_paths(shared, prefix)
 
 
 @pytest.fixture(scope="module")
-def real(shared):
-    out = {}
+def real(real_sets):
+    """The real sets detected blind (conftest.real_sets: once per run, shared with test_calib_real)."""
     for prefix, (inner, n, _) in REAL_SETS.items():
-        paths = _real_paths(shared, prefix)
-        assert len(paths) == n
-        out[prefix] = (paths,) + D.detect_images(paths, inner=inner, square_mm=30.0)
-    return out
+        assert REAL_BOARDS[prefix][0] == inner and len(real_sets[prefix][0]) == n
+    return real_sets
 
 
 @pytest.mark.parametrize("prefix", list(REAL_SETS))
