@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -99,18 +100,19 @@ def measure_valid(img: np.ndarray):
                                 (slice(h - k, h), slice(0, k)), (slice(h - k, h), slice(w - k, w))), out_patches):
         if o:
             seeds[rows, cols] = dark[rows, cols]
-    labels, n = ndimage.label(dark, np.ones((3, 3), bool))
-    touches = np.zeros(n + 1, bool)
+    n, labels = cv2.connectedComponents(dark.view(np.uint8), connectivity=8)   # label 0: not dark
+    touches = np.zeros(n, bool)
     touches[labels[seeds]] = True
     touches[0] = False
     outside = touches[labels]
     if outside.mean() < MIN_OUTSIDE:
         return None
-    inside, n = ndimage.label(~outside)
-    if n == 0:
+    n, inside, stats, _ = cv2.connectedComponentsWithStats((~outside).view(np.uint8), connectivity=4)
+    if n < 2:
         return None
-    largest = 1 if n == 1 else np.argmax(np.bincount(inside.ravel())[1:]) + 1
-    return ndimage.binary_erosion(inside == largest, np.ones((3, 3), bool), border_value=1)
+    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    # erosion by the 3 x 3 square; outside the image counts as valid (OpenCV's default border)
+    return cv2.erode((inside == largest).view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
 
 
 def disc_mask(shape, cx: float, cy: float, r: float) -> np.ndarray:
