@@ -212,11 +212,9 @@ def test_rim_boards_zero_wrong_ids_and_cut_boards_labelled(rim):
 
 
 @pytest.mark.mitsuba
-@pytest.mark.xfail(strict=True, reason="issue 16 target not met at 1024 px: blind ChArUco detection finds 48 "
-                   "of the 63 visible corners to 125 degrees on these 4 boards (76%), 103 of 131 (79%) on the "
-                   "8 boards of scenes/charuco_rim.toml (109 of 131, 83%, on them at 2048 px: met there; python "
-                   "-m benchmarks.bench_charuco); the misses lie at 100-125 degrees, zero wrong ids")
 def test_issue_target_80_percent_of_visible_corners_to_125_degrees(rim):
+    """Issue 16: blind ChArUco detection finds at least 80% of the visible corners to 125 degrees on
+    boards at the rim, many cut by it (the scene's first 4 boards)."""
     ds, corners, _ = rim
     vis = ds.truth[(ds.truth["visible"] == 1) & (ds.truth["zenith_deg"] <= 125.0)]
     found = vis.merge(corners[["pose", "corner"]], on=["pose", "corner"])

@@ -2,7 +2,9 @@
 the image circle's rim still gives correctly labelled corners.
 
 cv2.aruco finds the markers (ArucoDetector with DETECTOR_PARAMETERS; the candidates it rejected are
-read again along their curved sides, marker_cells.py) and cv2.aruco.CharucoDetector interpolates
+read again along their curved sides, marker_cells.py), then again on the image upsampled UPSAMPLE x
+for the ids the first pass missed (measured on scenes/charuco_rim.toml at 1024 px: 13 more markers
+of 84, 8 more corners of 131 found, 0 wrong ids), and cv2.aruco.CharucoDetector interpolates
 the chessboard corners from them (local homographies, then cornerSubPix). Its ids are the board's
 (scenes.board: OpenCV's frame is ours moved by one square). Each marker's geometry here is the
 affine map at its vertex nearest the point in question (its two sides there): on an HH image a
@@ -24,7 +26,10 @@ is believed, its id must be certain:
 
 Each corner is then refined by the project's edge model (subpix.refine_edge_model), started from
 OpenCV's corner (and, where that fit fails, from the strongest saddle point within half a cell:
-OpenCV's corner can start several px off at the rim), with the board axes from the markers. The
+OpenCV's corner can start several px off at the rim; then from a lattice of starts around it and
+the markers' prediction, charuco_starts.search_x_junction), with the board axes from the markers;
+a fit is kept only where the image is point-symmetric about it at the clean cell's scale
+(charuco_starts.point_symmetric: an X junction, not a square's side meeting a marker's border). The
 clean X junction of a ChArUco corner reaches only the white margin between the markers and the
 square's sides ((1 - marker_ratio) / 2 of a square), so the edge model is given the axes of that
 clean cell: its window (subpix.WINDOW_SQUARES of a cell, kept EDGE_MARGIN edge widths from the
@@ -40,6 +45,7 @@ import numpy as np
 from scenes.board import CharucoBoard
 
 from .images import to_uint8
+from .charuco_starts import point_symmetric, saddle_near, search_x_junction
 from .marker_cells import decode_candidates
 from .refine import SIGMA_OUTLIER, corner_axes, uncertain
 from .region import RIM_PX, near_rim, outside_image
@@ -47,8 +53,8 @@ from .result import ImageResult, empty_result
 from .subpix import refine_edge_model
 
 MARKER_TOL = 0.75           # x the shortest marker side in the image: two predictions closer than this agree
+UPSAMPLE = 2                # the second marker pass reads the image upsampled this many times
 MIN_MARKERS = 1             # confirmed markers a corner needs beside it
-SADDLE_SCALE = 0.12         # the saddle search smooths with this x the cell's side (markers' cells blur out)
 # cv2.aruco's marker detector, changed from its defaults: the chessboard's black squares are marker
 # candidates too, each a margin away from a marker, and the default minMarkerDistanceRate (0.125)
 # drops the marker in favour of the square (copies of one marker are merged here instead:
@@ -92,6 +98,31 @@ def charuco_corners(img8: np.ndarray, board: CharucoBoard, marker_corners, marke
     if ci is None:
         return np.zeros((0, 2)), np.zeros(0, int)
     return np.asarray(cc, np.float64).reshape(-1, 2), np.asarray(ci).ravel().astype(int)
+
+
+def _markers_at(img: np.ndarray, board: CharucoBoard):
+    """The markers cv2.aruco decodes in img, and those read from the candidates it rejected: (corners
+    (m, 4, 2), ids (m,), how many came from the rejected)."""
+    mc, mi, rejected = find_markers(to_uint8(img), board)
+    xc, xi = decode_candidates(img, rejected, board)
+    xnew = ~np.isin(xi, mi)
+    return np.concatenate([mc, xc[xnew]]), np.concatenate([mi, xi[xnew]]), len(np.unique(xi[xnew]))
+
+
+def all_markers(img: np.ndarray, board: CharucoBoard):
+    """Markers of the image, then of the image upsampled UPSAMPLE x (the rim's markers are a few px
+    a cell: OpenCV's thresholds and cell sampling read more of them there), the second pass adding
+    the ids the first did not find: (corners (m, 4, 2) in the image's pixels, ids (m,), notes)."""
+    mc, mi, rej = _markers_at(img, board)
+    notes = [f"{rej} markers read from candidates OpenCV rejected (curved sides)"] if rej else []
+    up = cv2.resize(np.asarray(img, np.float32), None, fx=UPSAMPLE, fy=UPSAMPLE, interpolation=cv2.INTER_CUBIC)
+    uc, ui, _ = _markers_at(up, board)
+    unew = ~np.isin(ui, mi)
+    if unew.any():                          # pixel centres: x = (x_up + 0.5) / UPSAMPLE - 0.5
+        notes.append(f"{len(np.unique(ui[unew]))} markers read only at {UPSAMPLE}x")
+        mc = np.concatenate([mc, (uc[unew] + 0.5) / UPSAMPLE - 0.5])
+        mi = np.concatenate([mi, ui[unew]])
+    return mc, mi, notes
 
 
 class _Markers:
@@ -183,13 +214,7 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     mask of the pixels that are image (markers and corners outside it, or at its rim, are left out)."""
     n = board.n_corners
     img8 = to_uint8(img)
-    mc, mi, rejected = find_markers(img8, board)
-    notes = []
-    xc, xi = decode_candidates(img, rejected, board)
-    xnew = ~np.isin(xi, mi)
-    if xnew.any():
-        notes.append(f"{len(np.unique(xi[xnew]))} markers read from candidates OpenCV rejected (curved sides)")
-        mc, mi = np.concatenate([mc, xc[xnew]]), np.concatenate([mi, xi[xnew]])
+    mc, mi, notes = all_markers(img, board)
     if len(mi) == 0:
         return empty_result(board, f"no ArUco marker of {board.dictionary} found", "charuco")
     mc, mi, twice = _merge_copies(mc, mi)
@@ -331,33 +356,15 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
         near = np.linalg.norm(fit - mean[idx], axis=-1) <= half[idx]
         strayed[idx[ok & ~near]] = True
         good = ok & near
+        good[good] = point_symmetric(img, fit[good], board.margin * e[idx[good], 0], board.margin * e[idx[good], 1])
         out[idx[good]], sigma[idx[good]], fitted[idx[good]] = fit[good], sig[good], True
+    miss = np.nonzero(have & ~fitted)[0]        # last: a lattice of starts around both (charuco_starts)
+    if len(miss):
+        fit, sig, ok = search_x_junction(img, np.stack([uv[miss], mean[miss]], 1), board.margin * e[miss, 0],
+                                         board.margin * e[miss, 1], k_i[miss], k_j[miss], valid)
+        near = np.linalg.norm(fit - mean[miss], axis=-1) <= half[miss]
+        strayed[miss[ok & ~near]] = True
+        good = ok & near
+        out[miss[good]], sigma[miss[good]], fitted[miss[good]] = fit[good], sig[good], True
     strayed &= ~fitted
     return out, sigma, fitted, strayed
-
-
-def saddle_near(img: np.ndarray, pts: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """(n, 2) the strongest saddle point (Hessian determinant most negative, image smoothed at
-    SADDLE_SCALE of the cell, so that the markers' small cells blur out and the board's corner
-    dominates) within `radius` px of each point (n,): a start for the edge model."""
-    from scipy import ndimage
-
-    out = np.full((len(pts), 2), np.nan)
-    h, w = img.shape
-    for k, (p, r) in enumerate(zip(pts, radius)):
-        R = int(np.ceil(r)) + 4
-        x0, y0 = int(round(p[0])), int(round(p[1]))
-        xa, xb, ya, yb = max(x0 - 2 * R, 0), min(x0 + 2 * R + 1, w), max(y0 - 2 * R, 0), min(y0 + 2 * R + 1, h)
-        if xb - xa < 5 or yb - ya < 5:
-            continue
-        patch = ndimage.gaussian_filter(np.asarray(img[ya:yb, xa:xb], np.float64), max(1.0, SADDLE_SCALE * 2 * r))
-        gy, gx = np.gradient(patch)
-        gyy, gyx = np.gradient(gy)
-        _, gxx = np.gradient(gx)
-        sad = gyx ** 2 - gxx * gyy
-        yy, xx = np.mgrid[ya:yb, xa:xb]
-        sad[np.hypot(xx - p[0], yy - p[1]) > r] = -np.inf
-        j = np.unravel_index(np.argmax(sad), sad.shape)
-        if np.isfinite(sad[j]) and sad[j] > 0:
-            out[k] = (xx[j], yy[j])
-    return out
