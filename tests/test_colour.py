@@ -16,6 +16,7 @@ import tomllib
 import numpy as np
 import pytest
 
+from lens_models import aperture as A
 from lens_models import glass
 from lens_models import prescription as P
 from lens_models.errors import LensFileError
@@ -197,9 +198,11 @@ def test_aperture_rays_per_wavelength_converge_to_that_wavelengths_chief_ray(pre
     phi = rng.uniform(0, 2 * np.pi, rho.size)
     q = d_lens.center + np.stack([rho * np.cos(phi), rho * np.sin(phi)], -1)
     chief_d = d_lens.unproject(q).direction
+    clear = A.clear_apertures(presc)            # the d line's (the stop at f/2.8 is scaled below)
+    clear = clear[:presc.stop_index] + (clear[presc.stop_index] * 2.8 / 32.0,) + clear[presc.stop_index + 1:]
     for nm in (LINES["C"], LINES["F"]):
         m = d_lens.at_wavelength(nm)
-        assert [s.sd for s in m.pupil.sysm.surfs] == [s.sd for s in d_lens.pupil.sysm.surfs]
+        assert [s.sd for s in m.pupil.sysm.surfs] == list(clear)
         u, v = np.repeat(q[:, 0], a.size), np.repeat(q[:, 1], a.size)
         _, _, _, dx, dy, dz, w = m.aperture_rays(u, v, np.tile(a, rho.size), np.tile(b, rho.size))
         d = (np.stack([dx, dy, dz], -1) * w[:, None]).reshape(rho.size, a.size, 3).sum(1)
