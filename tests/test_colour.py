@@ -298,3 +298,24 @@ def test_seeded_corners_of_each_channel_land_on_that_channels_truth(rgb_set):
     assert rim.sum() >= 30
     assert all(v < 0.05 for v in med.values()), med
     assert d_b > 2 * own_b
+
+
+def test_decentred_draw_per_wavelength_round_trips_and_shows_its_colour(presc):
+    """A tolerance draw (decentred and tilted: every pixel traced in full) at C, d and F: project
+    inverts unproject at each wavelength to 1e-9 px, and the C and F chief rays land the lateral
+    colour (> 0.03 px somewhere on this 256 px lens) away from the d line's."""
+    from lens_models import tolerance
+
+    m = TracedModel((256, 256), None, 110.0, tolerance.draw(presc, 3), H110 / 124.0, colour="rgb")
+    rng = np.random.default_rng(12)
+    rho = 120.0 * np.sqrt(rng.uniform(0, 0.95, 100))
+    phi = rng.uniform(0, 2 * np.pi, rho.size)
+    q = m.center + np.stack([rho * np.cos(phi), rho * np.sin(phi)], -1)
+    for c, ch in m.channel_lenses():
+        assert not ch.symmetric
+        rays = ch.unproject(q)
+        X = rays.origin + rays.direction * rng.uniform(300, 3000, (rho.size, 1))
+        qq, ok = ch.project(X)
+        assert ok.all() and np.abs(qq - q).max() < 1e-9, c
+        off = np.abs(m.project(X)[0] - q).max()      # the colour lens's truth: the d line
+        assert (off < 1e-9) if c == "G" else (off > 0.03), (c, off)
