@@ -19,6 +19,8 @@ zenith, and what it does to seeded corners of an RGB render.
    error, and the RMS per coordinate; beside them the shift the truth predicts (the channel's own
    truth minus the d line's, radial; for the averaged image the mean of the three).
    colour_corners.csv + .png, colour.md + colour.json (all tables).
+3. --timing: seconds per image of the RGB render against the same lens without colour (one
+   channel), the scene's first pose, median of 3 after a first render each, in the same run.
 Progress on stderr.
 """
 from __future__ import annotations
@@ -84,6 +86,29 @@ def rule_table(lens, fields_deg) -> pd.DataFrame:
             h[nm], _, _, _ = meridional(m.nominal_system, m.w_of_field(np.radians(fields_deg)))
         out[f"C_minus_F_um_{rule}"] = 1000.0 * (h[C_NM] - h[F_NM])
     return pd.DataFrame(out)
+
+
+def timing(lens, scene, reps=3) -> dict:
+    """Seconds per image, RGB (three passes) against one channel (the d line), same pose and seed."""
+    import time
+
+    from common.rotations import rodrigues_to_matrix
+    from harness import render as hr
+    from scenes.poses import generate_poses
+
+    pose = generate_poses(scene, lens).iloc[0]
+    R, t = rodrigues_to_matrix(pose[["rx", "ry", "rz"]].to_numpy(float)), pose[["tx", "ty", "tz"]].to_numpy(float)
+    out = {}
+    for name, m in (("one channel", lens.at_wavelength(None)), ("rgb", lens)):
+        r = hr.BoardRenderer(m, scene)
+        r.render(R, t, 1)
+        s = []
+        for k in range(reps):
+            t0 = time.perf_counter()
+            r.render(R, t, 2 + k)
+            s.append(time.perf_counter() - t0)
+        out[name] = float(np.median(s))
+    return {"one_channel_s": out["one channel"], "rgb_s": out["rgb"], "ratio": out["rgb"] / out["one channel"]}
 
 
 def _radial(uv, ref, center):
@@ -200,6 +225,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-render", action="store_true", help="the lens's table only")
     ap.add_argument("--seed", type=int, default=0, help="seed of the seeded detection's start offsets")
     ap.add_argument("--rules", action="store_true", help="C - F under optiland's dispersion rules too")
+    ap.add_argument("--timing", action="store_true", help="RGB render seconds against one channel")
     a = ap.parse_args(argv)
     from common.jsonfile import write_markdown_and_json
     from common.tables import write_table
@@ -227,6 +253,12 @@ def main(argv=None) -> int:
         write_table(rules, out / "colour_rules.csv")
         text += ["", "C - F (um) by dispersion rule (nd and vd the same):", "", _md(rules, ".3f")]
         obj["rules"] = rules.to_dict("records")
+    if a.timing:
+        _say("timing the RGB render against one channel")
+        tm = timing(lens, scene)
+        text += ["", f"Render time per image ({lens.image_size[0]} px, {scene.render['spp']} spp): one channel "
+                 f"{tm['one_channel_s']:.3f} s, RGB {tm['rgb_s']:.3f} s, ratio {tm['ratio']:.2f}"]
+        obj["timing"] = tm
     if not a.no_render:
         from harness import render as hr
         from harness.dataset import load_dataset
