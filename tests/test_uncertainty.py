@@ -91,19 +91,28 @@ def test_rho_s_column_by_central_difference_matches_a_wider_step():
     assert np.max(np.abs(ref[ok])) > 0.01                   # pixels beyond rho_s do move with it
 
 
-def _monte_carlo(case, distance, n_views, draws, seed):
-    """Refits of one pose set on fresh noise: per pixel the observed variance of the difference to the
-    truth (frame change fitted) and the mean predicted variance; n_eff of the predicted covariance."""
+def _refits(case, n_views, draws, seed):
+    """Refits of one pose set on fresh noise: (truth, [CalibResult] of each draw)."""
     make, model, kw = CASES[case]
     truth = make()
     rng = np.random.default_rng(seed)
     poses = generate_poses(truth, n_views, rng, inner=INNER, square_mm=SQUARE, distance_mm=(400.0, 1200.0))
-    diffs, pred, q = [], [], None
+    fits = []
     for _ in range(draws):
         c = corners_for(truth, poses, rng, NOISE_PX, inner=INNER, square_mm=SQUARE).drop(columns="zenith_deg")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            res = calib.calibrate(c, model, truth.image_size, **kw)
+            fits.append(calib.calibrate(c, model, truth.image_size, **kw))
+    return truth, fits
+
+
+def _monte_carlo(truth, fits, distance):
+    """Per pixel, over the refits: the observed variance of the difference to the truth (frame change
+    fitted) and the mean predicted variance at that distance; with the last refit (for n_eff)."""
+    diffs, pred, q = [], [], None
+    for res in fits:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
             if q is None:
                 q, zen = U.pixel_grid(truth, 6, float(res.residuals["zenith_deg"].max()))
             d, _, _ = U.projection_difference(truth, res.lens, q, distance,
@@ -145,13 +154,20 @@ def _check_mc(zen, obs, pred, res, distance, draws):
 
 def test_monte_carlo_central_uncertainty_matches_refits():
     """ocam truth, 8 views, 0.1 px noise: 60 refits (about 3 s of fits)."""
-    zen, obs, pred, res = _monte_carlo("ocam", np.inf, 8, 60, 11)
+    zen, obs, pred, res = _monte_carlo(*_refits("ocam", 8, 60, 11), np.inf)
     _check_mc(zen, obs, pred, res, np.inf, 60)
+
+
+@pytest.fixture(scope="module")
+def ame_refits():
+    """AME truth (pancam_like@0.125, rho_s fixed at the truth's), 8 views: 64 refits (about 30 s of fits),
+    made once and read at both distances below (the refits do not depend on the distance)."""
+    return _refits("ame", 8, 64, 12)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("distance", [1000.0, np.inf])
-def test_monte_carlo_noncentral_uncertainty_matches_refits(distance):
-    """AME truth (pancam_like@0.125, rho_s fixed at the truth's), 8 views: 64 refits (about 30 s of fits)."""
-    zen, obs, pred, res = _monte_carlo("ame", distance, 8, 64, 12)
+def test_monte_carlo_noncentral_uncertainty_matches_refits(ame_refits, distance):
+    """AME truth (pancam_like@0.125, rho_s fixed at the truth's), 8 views: the 64 refits of ame_refits."""
+    zen, obs, pred, res = _monte_carlo(*ame_refits, distance)
     _check_mc(zen, obs, pred, res, distance, 64)
