@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 STAMP := .venv/.hhcal-installed
 
-.PHONY: setup test synth-bench nikkor-bench aperture-study bench-models bench-render bench-detect bench-charuco bench-xgrid bench-calib bench-study bench-aperture ablation ablation-ci clean
+.PHONY: setup test synth-bench nikkor-bench aperture-study bench-models bench-render bench-detect bench-charuco bench-xgrid bench-calib bench-study bench-aperture bench-colour ablation ablation-ci clean
 
 setup: $(STAMP)
 
@@ -63,6 +63,10 @@ bench-aperture: $(STAMP)
 
 # issue 17 part 3: the aperture-bias study on the traced Nikkor (scenes/nikkor_aperture.toml; needs
 # ../shared); about 1.5-2 h on 2 cores
+# issue 17 part 4: the traced Nikkor's lateral colour (C, d, F) and seeded corners of an RGB render
+bench-colour: $(STAMP)
+	$(PY) -m benchmarks.bench_colour --rules --timing
+
 aperture-study: $(STAMP)
 	$(PY) -m benchmarks.bench_aperture_study --out reports/out/aperture --f-numbers 11 5.6 2.8 --blur-control 0.7 --refit-seeded
 
