@@ -208,7 +208,7 @@ def test_rim_boards_zero_wrong_ids_and_cut_boards_labelled(rim):
     assert missed
     for p in missed:
         why = report.loc[report["pose"] == p, "reason"].iloc[0]
-        assert isinstance(why, str) and ("corners dropped" in why or "not searched" in why or "none" in why), why
+        assert isinstance(why, str) and ("corners dropped" in why or "no marker gives their ids" in why or "none" in why), why
 
 
 @pytest.mark.mitsuba
@@ -260,3 +260,57 @@ def test_cli_folder_of_images_with_board_spec(rim, tmp_path, capsys):
     assert main(["detect", str(folder), "--board", "charuco:7x5", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--board" in err[0]
+
+
+# --- grid growth (harness.detect.charuco_grow) on a synthetic image ---------------------------------
+
+def _affine_charuco_image(board, A, t, shape=(360, 480), ss=4, seed=0):
+    """The board's radiance through the affine map px = A @ (x, y) + t, area-sampled (ss x ss per pixel),
+    with a little noise."""
+    h, w = shape
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    ou, ov = (a.ravel() for a in np.meshgrid(o, o))
+    U = (u[..., None] + ou).reshape(-1) - t[0]
+    V = (v[..., None] + ov).reshape(-1) - t[1]
+    xy = np.linalg.solve(A, np.stack([U, V]))
+    val = np.nan_to_num(board.radiance_at(xy[0], xy[1]), nan=0.5).reshape(h, w, ss * ss).mean(-1)
+    return val + np.random.default_rng(seed).normal(0, 0.01, val.shape)
+
+
+def _grow_case(shift_ids):
+    from harness.detect.charuco_grow import grow
+    from harness.detect.subpix import refine_edge_model
+
+    board = CharucoBoard((7, 5), 120.0, dictionary="DICT_4X4_50", marker_ratio=0.6)
+    A, t = np.array([[0.5, 0.08], [-0.05, 0.45]]), np.array([110.0, 80.0])
+    img = _affine_charuco_image(board, A, t)
+    truth = board.corners_board()[:, :2] @ A.T + t
+    nx = board.inner[0]
+    seeds = [0, 1, nx, nx + 1]                   # a 2 x 2 block of accepted corners
+    uv = np.full((board.n_corners, 2), np.nan)
+    e = np.repeat((A * board.square_mm * board.margin).T[None], len(seeds), 0)
+    fit, sig, ok, info = refine_edge_model(img, truth[seeds], e[:, 0], e[:, 1])
+    assert ok.all()
+    ids = np.array(seeds) + shift_ids            # shift_ids = 1: the block labelled one column off
+    uv[ids] = fit
+    sigma = np.full(board.n_corners, np.nan)
+    sigma[ids] = sig
+    look = np.full((board.n_corners, 2), np.nan)
+    look[ids] = np.stack([info["contrast"], info["edge_sigma"]], -1)
+    return truth, grow(img, board, uv, sigma, look)
+
+
+def test_grid_growth_finds_the_board_from_a_block_of_corners():
+    """From a 2 x 2 block of corners with their ids, growth reaches every corner of an affine ChArUco
+    image, each within 0.1 px of its own id's truth."""
+    truth, (uv, _, _, added) = _grow_case(0)
+    assert added.sum() == len(truth) - 4
+    assert np.hypot(*(uv - truth).T).max() < 0.1
+
+
+def test_grid_growth_refuses_a_block_labelled_one_column_off():
+    """The same block labelled one column off (a wrong id, the case growth must never extend): the
+    X junctions next to it have the other colour order, so nothing is added."""
+    _, (_, _, _, added) = _grow_case(1)
+    assert not added.any()

@@ -45,7 +45,8 @@ import numpy as np
 from scenes.board import CharucoBoard
 
 from .images import to_uint8
-from .charuco_starts import point_symmetric, saddle_near, search_x_junction
+from .charuco_grow import grow
+from .charuco_starts import saddle_near, search_x_junction, unlike_others
 from .marker_cells import decode_candidates
 from .refine import SIGMA_OUTLIER, corner_axes, uncertain
 from .region import RIM_PX, near_rim, outside_image
@@ -234,7 +235,7 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     lone = int((~np.isin(_adjacent_markers(board), mk.ids).any(1)).sum())
     if lone:
         notes.append(f"{lone} of the board's corners have no confirmed marker beside them ({len(mk.ids)} of its "
-                     f"{board.n_markers} markers confirmed): their ids are unknown, not searched")
+                     f"{board.n_markers} markers confirmed): no marker gives their ids (grid growth may)")
     cc, ci = charuco_corners(img8, board, mk.corners, mk.ids)   # from the confirmed markers only
     uv = np.full((n, 2), np.nan)
     uv[ci] = cc
@@ -249,10 +250,16 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     if not have.any():
         notes += [f"{v} corners dropped: {k}" for k, v in dropped.items() if v]
         return empty_result(board, "no ChArUco corner with a certain id: " + "; ".join(notes), "charuco")
-    out, sigma, fitted, strayed = _refine(img, board, mk, uv, valid)
-    dropped["the edge model did not fit them"] = int((have & ~fitted & ~strayed).sum())
+    out, sigma, fitted, strayed, look = _refine(img, board, mk, uv, valid)
+    unlike = fitted & unlike_others(look)
+    fitted &= ~unlike
+    dropped["contrast or edge width unlike the image's other corners (no X junction of the board)"] = int(unlike.sum())
+    dropped["the edge model did not fit them"] = int((have & ~fitted & ~strayed & ~unlike).sum())
     dropped["fitted more than half a cell from their markers' prediction"] = int(strayed.sum())
-    out[~fitted], sigma[~fitted] = np.nan, np.nan
+    out[~fitted], sigma[~fitted], look[~fitted] = np.nan, np.nan, np.nan
+    out, sigma, look, grown = grow(img, board, out, sigma, look, valid)
+    if grown.any():
+        notes.append(f"{int(grown.sum())} corners added by grid growth from the corners with certain ids")
     wild = uncertain(sigma)
     ok_s = np.isfinite(sigma)
     if ok_s.sum() >= 4:     # the mirror of refine.uncertain: a fit far below the image's noise matched its few
@@ -308,7 +315,8 @@ def _check_corners(board: CharucoBoard, mk: _Markers, uv: np.ndarray):
 
 def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     """Edge-model fit of every corner uv (NaN: none) with the axes of the clean cell (module
-    docstring): (uv, sigma, fitted, strayed: fitted but too far from the markers' prediction)."""
+    docstring): (uv, sigma, fitted, strayed: fitted but too far from the markers' prediction, look: (n, 2)
+    each fit's contrast and edge width)."""
     n = board.n_corners
     pred, idx, obj = _corner_predictions(board, mk)
     s = board.square_mm
@@ -342,6 +350,7 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     starts = (lambda sel: uv[sel], lambda sel: saddle_near(img, uv[sel], half[sel]), lambda sel: mean[sel],
               lambda sel: saddle_near(img, mean[sel], half[sel]))
     strayed = np.zeros(n, bool)
+    look = np.full((n, 2), np.nan)                          # the fit's contrast and edge width
     for make in starts:
         miss = np.nonzero(have & ~fitted)[0]
         if not len(miss):
@@ -356,15 +365,16 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
         near = np.linalg.norm(fit - mean[idx], axis=-1) <= half[idx]
         strayed[idx[ok & ~near]] = True
         good = ok & near
-        good[good] = point_symmetric(img, fit[good], board.margin * e[idx[good], 0], board.margin * e[idx[good], 1])
         out[idx[good]], sigma[idx[good]], fitted[idx[good]] = fit[good], sig[good], True
+        look[idx[good]] = np.stack([info["contrast"], info["edge_sigma"]], -1)[good]
     miss = np.nonzero(have & ~fitted)[0]        # last: a lattice of starts around both (charuco_starts)
     if len(miss):
-        fit, sig, ok = search_x_junction(img, np.stack([uv[miss], mean[miss]], 1), board.margin * e[miss, 0],
+        fit, sig, ok, lk = search_x_junction(img, np.stack([uv[miss], mean[miss]], 1), board.margin * e[miss, 0],
                                          board.margin * e[miss, 1], k_i[miss], k_j[miss], valid)
         near = np.linalg.norm(fit - mean[miss], axis=-1) <= half[miss]
         strayed[miss[ok & ~near]] = True
         good = ok & near
         out[miss[good]], sigma[miss[good]], fitted[miss[good]] = fit[good], sig[good], True
+        look[miss[good]] = lk[good]
     strayed &= ~fitted
-    return out, sigma, fitted, strayed
+    return out, sigma, fitted, strayed, look

@@ -28,6 +28,9 @@ SADDLE_SCALE = 0.12         # the saddle search smooths with this x the cell's s
 SEARCH_PX = 3.0             # search_x_junction: starts on a 1 px lattice within this of each given point
 RING_FRACTIONS = (0.4, 0.7)  # rings, x the clean cell's shortest side, on which an X junction is point-symmetric
 X_SYMMETRY = 0.9            # ... with x_junction_score above this on every ring
+CONTRAST_RATIO = (0.85, 1.2)  # unlike_others: a fit's contrast outside this x the image's median
+EDGE_RATIO_MAX = 1.5        # ... or its edge width above this x the median
+MIN_LOOKS = 4               # ... judged where this many fits give the medians
 AGREE_PX = 0.5              # every fit that passes must lie within this of the others: one X junction
 
 
@@ -76,7 +79,8 @@ def _lattice() -> np.ndarray:
 def search_x_junction(img, centres, e_i, e_j, k_i, k_j, valid=None):
     """The edge model from a lattice of starts around each corner's centres (n, c, 2) (NaN rows: none),
     with its clean cell's axes e_i, e_j (n, 2) and curvatures (module docstring). Returns (uv (n, 2),
-    sigma (n,), ok (n,)): ok where the passing fits agree on one X junction."""
+    sigma (n,), ok (n,), look (n, 2): the fit's contrast and edge width): ok where the passing fits agree
+    on one X junction."""
     n = len(centres)
     off = _lattice()
     st = (np.asarray(centres, float)[:, :, None, :] + off[None, None]).reshape(n, -1, 2)   # (n, s, 2)
@@ -87,16 +91,19 @@ def search_x_junction(img, centres, e_i, e_j, k_i, k_j, valid=None):
     fit = np.full_like(flat, np.nan)
     sig = np.full(len(flat), np.nan)
     good = np.zeros(len(flat), bool)
+    lk = np.full((len(flat), 2), np.nan)
     if use.any():
-        f, g, ok, _ = refine_edge_model(img, flat[use], rep(e_i)[use], rep(e_j)[use], rep(k_i)[use], rep(k_j)[use],
+        f, g, ok, info = refine_edge_model(img, flat[use], rep(e_i)[use], rep(e_j)[use], rep(k_i)[use], rep(k_j)[use],
                                         valid=valid)
         sym = point_symmetric(img, f[ok], rep(e_i)[use][ok], rep(e_j)[use][ok])
         k = np.nonzero(use)[0][np.nonzero(ok)[0][sym]]
         fit[k], sig[k], good[k] = f[ok][sym], g[ok][sym], True
-    fit, sig, good = fit.reshape(n, s, 2), sig.reshape(n, s), good.reshape(n, s)
+        lk[k] = np.stack([info["contrast"], info["edge_sigma"]], -1)[ok][sym]
+    fit, sig, good, lk = fit.reshape(n, s, 2), sig.reshape(n, s), good.reshape(n, s), lk.reshape(n, s, 2)
     out = np.full((n, 2), np.nan)
     sigma = np.full(n, np.nan)
     found = np.zeros(n, bool)
+    look = np.full((n, 2), np.nan)
     for c in range(n):
         p = fit[c][good[c]]
         if not len(p):
@@ -105,5 +112,21 @@ def search_x_junction(img, centres, e_i, e_j, k_i, k_j, valid=None):
         if np.linalg.norm(p - med, axis=1).max() > AGREE_PX:
             continue                        # two X junctions within reach: not one corner
         best = np.argmin(np.linalg.norm(p - med, axis=1))
-        out[c], sigma[c], found[c] = p[best], sig[c][good[c]][best], True
-    return out, sigma, found
+        out[c], sigma[c], found[c], look[c] = p[best], sig[c][good[c]][best], True, lk[c][good[c]][best]
+    return out, sigma, found, look
+
+
+def unlike_others(look: np.ndarray) -> np.ndarray:
+    """(n,) bool: fits (contrast, edge width) (n, 2) (NaN: none) unlike the image's other corners: one
+    board in one image has one contrast and one blur, and a fit on a square's side meeting a marker's
+    border has less of the first and more of the second (measured over the rim scenes and random
+    ChArUco cases: every fit within 0.5 px of a true corner had 0.93-2.05 x its image's median
+    contrast, 99% of them 0.98-1.02, and at most 1.27 x its median edge width; the fits 1.8-12 px off
+    0-0.81 x or 1.5-5.7 x in most cases). Judged where MIN_LOOKS fits give the medians."""
+    have = np.isfinite(look).all(1)
+    out = np.zeros(len(look), bool)
+    if have.sum() < MIN_LOOKS:
+        return out
+    con, edge = look[have].T / np.median(look[have], axis=0)[:, None]
+    out[have] = (con < CONTRAST_RATIO[0]) | (con > CONTRAST_RATIO[1]) | (edge > EDGE_RATIO_MAX)
+    return out
