@@ -13,14 +13,21 @@ from scipy import ndimage
 from harness.detect import subpix as S
 
 
-def draw_junction(c, phi1, phi2, k1, k2, size=41, bloom=0.0, ss=8):
+def draw_junction(c, phi1, phi2, k1, k2, size=41, bloom=0.0, ss=8, rng=None):
     """(size, size) image of an X junction at c: black where d1 * d2 > 0 (d_k the signed distance
     to circle k through c, curvature k_k, normal angle phi_k), white elsewhere, with the black
-    squares shrunk by `bloom` px along both normals; pixel value = area average."""
+    squares shrunk by `bloom` px along both normals; pixel value = area average over ss x ss
+    sub-samples (rng given: one sample jittered at random inside each of the ss x ss strata, every
+    pixel on its own: what a box-filtered render with a stratified sampler of ss^2 spp gives)."""
     o = (np.arange(ss) + 0.5) / ss - 0.5
     y, x = np.mgrid[0:size, 0:size].astype(float)
-    sx = (x[..., None, None] + o[None, None, None, :]).reshape(size, size, -1)
-    sy = (y[..., None, None] + o[None, None, :, None]).reshape(size, size, -1)
+    jx = np.broadcast_to(o[None, None, None, :], (size, size, ss, ss))
+    jy = np.broadcast_to(o[None, None, :, None], (size, size, ss, ss))
+    if rng is not None:
+        jx = jx + rng.uniform(-0.5, 0.5, jx.shape) / ss
+        jy = jy + rng.uniform(-0.5, 0.5, jy.shape) / ss
+    sx = (x[..., None, None] + jx).reshape(size, size, -1)
+    sy = (y[..., None, None] + jy).reshape(size, size, -1)
     ds = []
     for phi, k in ((phi1, k1), (phi2, k2)):
         n = np.array([np.cos(phi), np.sin(phi)])
@@ -73,9 +80,9 @@ def test_model_jacobian_matches_finite_differences():
 ])
 def test_recovers_curved_acute_corners_where_cornersubpix_is_biased(phi1, phi2, k1, k2):
     """Noise-free exact images: the edge model lands within 0.01 px of a straight corner and within
-    0.05 px of the curved acute ones (measured here 0.004, 0.019, 0.042; 0.005-0.069 over other
-    sub-pixel placements: the model's erf-product profile is not exactly a box-filtered wedge),
-    where plain cornerSubPix is off by 5x more (0.05, 0.23, 0.29): the bias the model removes."""
+    0.05 px of the curved acute ones (measured here 0.005, 0.007, 0.016: the model's erf-product
+    profile is not exactly a box-filtered wedge), where plain cornerSubPix is off by 5x more (0.05,
+    0.23, 0.29): the bias the model removes."""
     import cv2
 
     c = np.array([20.3, 19.6])
@@ -104,15 +111,14 @@ def test_bloomed_corner_stays_at_the_centre_of_symmetry():
     assert abs(abs(info["bloom"][0]) - 1.5) < 0.15
 
 
-@pytest.mark.xfail(strict=True, reason="the drawn junction (pixel box, Gaussian blur) is not exactly the model: "
-                   "with no noise at all the fit leaves 0.012 rms on the edge pixels, sits a fixed 0.011 px off "
-                   "and reports sigma 0.023 px; under white noise that offset fails the 3-standard-error bias test "
-                   "and sigma_px overstates the scatter about the mean 1.33x (0.034 vs 0.026 px): the sandwich "
-                   "counts the fixed misfit as noise. On an image that is exactly the model both hold (test "
-                   "below), and on renders sigma matches (RMS of error/sigma 0.87-1.27 per 10-degree bin)")
 def test_reported_sigma_matches_the_scatter_under_noise():
     """Gaussian pixel noise on a blurred junction, 200 draws: the RMS error per coordinate agrees
-    with the reported sigma_px within 25%, and there is no bias beyond 3 standard errors."""
+    with the reported sigma_px within 25%, and there is no bias beyond 3 standard errors (measured:
+    RMS 0.025 px, median sigma_px 0.031, mean error (0.001, 0.002) px against 3 standard errors
+    (0.004, 0.006)). This was a strict xfail while draw_junction averaged its sub-samples along the
+    pixel's diagonal only (ss points, not ss x ss): that image was not a box-filtered one, and the
+    fit sat 0.011 px off on it; with the true pixel area it holds, with or without pixel_lock's term
+    (the edge is 0.64 px wide here: no pixel locking)."""
     c = np.array([20.3, 19.6])
     clean = ndimage.gaussian_filter(draw_junction(c, 0.2, 0.9, 0.008, -0.012, ss=16), 0.6)
     _assert_sigma_is_the_scatter(clean, c, axes_for(0.2, 0.9, 20.0))
@@ -139,7 +145,7 @@ def test_reported_sigma_matches_the_scatter_when_the_image_is_the_model():
     """White Gaussian noise on an image drawn by the model itself (curved acute junction, edge
     width 0.8 px), 200 draws: the RMS error per coordinate agrees with the median reported sigma_px
     within 25% (measured 0.0303 vs 0.0288 px), and no bias beyond 3 standard errors. So the sandwich
-    covariance is right where the model holds; the xfail above is the cost of a misfit."""
+    covariance is right where the model holds."""
     c = np.array([20.3, 19.6])
     e_i, e_j = axes_for(0.2, 0.9, 20.0)
     yy, xx = np.mgrid[0:41, 0:41].astype(float)
@@ -147,6 +153,78 @@ def test_reported_sigma_matches_the_scatter_when_the_image_is_the_model():
     p = np.array([[c[0], c[1], phi_i, 0.008, phi_j, -0.012, 0.8, 0.1, 0.0, 0.0, 0.8, 0.0]])
     clean = S._model(p, xx.ravel()[None], yy.ravel()[None], np.zeros((1, 2)), False)[0].reshape(41, 41)
     _assert_sigma_is_the_scatter(clean, c, (e_i, e_j))
+
+
+def _rendered_junctions(rng, n, aligned):
+    """n random junctions drawn like a 16-spp render (box pixel, stratified 4 x 4 sampler, no blur):
+    angles 35-145 deg apart, curvatures within +-0.01 / px, squares of 10-26 px, the corner anywhere
+    inside its pixel; aligned: one line within 2 deg of a pixel axis (else at any angle)."""
+    out = []
+    for _ in range(n):
+        phi1 = rng.integers(0, 4) * np.pi / 2 + np.radians(rng.uniform(-2, 2)) if aligned else rng.uniform(0, np.pi)
+        phi2 = phi1 + np.radians(rng.uniform(35, 145))
+        k1, k2 = rng.uniform(-0.01, 0.01, 2)
+        L = rng.uniform(10, 26)
+        size = int(2 * np.ceil(1.2 * L) + 9)
+        c = size // 2 + rng.uniform(-0.5, 0.5, 2)
+        img = draw_junction(c, phi1, phi2, k1, k2, size=size, ss=4, rng=rng)
+        start = c + 0.3 * np.array([np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a)])
+        out.append((img, c, axes_for(phi1, phi2, L), start))
+    return out
+
+
+@pytest.mark.parametrize("aligned", [False, True])
+def test_sigma_predicts_the_error_of_a_sharp_render(aligned):
+    """On sharp renders (box pixels, 16-spp stratified noise, no blur) a corner's error has two
+    parts of like size: the sampling noise, which the sandwich covariance predicts, and the erf
+    profile's pixel locking (pixel_lock.py), which stays at any spp and is largest where a line runs
+    along a pixel axis. sigma_px carries both: over random corners the RMS error per coordinate
+    lies within 0.75-1.33x the RMS of sigma_px (60 corners, 120 coordinates: about 3 standard
+    errors of the ratio), with one line within 2 deg of a pixel axis too (measured on these seeds
+    and two more each: ratio 0.98-1.14 at random angles and 0.86-0.99 with a line along an axis;
+    from the sandwich alone 1.10-1.31 and 1.40-1.61, which this test rejects)."""
+    rng = np.random.default_rng(21 if aligned else 20)
+    err, sig = [], []
+    for img, c, (e_i, e_j), start in _rendered_junctions(rng, 60, aligned):
+        uv, s, ok, _ = S.refine_edge_model(img, start[None], e_i, e_j)
+        assert ok[0]
+        err.append(uv[0] - c)
+        sig.append(s[0])
+    err, sig = np.array(err), np.array(sig)
+    ratio = np.sqrt(np.mean(err ** 2)) / np.sqrt(np.mean(sig ** 2))
+    assert 0.75 < ratio < 1.33, (ratio, np.sqrt(np.mean(err ** 2)), np.sqrt(np.mean(sig ** 2)))
+
+
+def test_pixel_locking_of_a_1d_step_against_a_direct_fit():
+    """pixel_lock's phase bias (closed-form trapezoid pixels, its own Gauss-Newton over all phases)
+    against scipy's least_squares of the same erf on pixels averaged over 64 x 64 sub-samples of a
+    tilted, blurred step (two tilts, three widths: sharp box and blurred); the offset variance of an
+    edge along a pixel axis is the phase bias's mean square (Parseval), that of one tilted by 10 deg
+    across 20 rows much less."""
+    from scipy.optimize import least_squares
+    from scipy.special import ndtr
+
+    from harness.detect import pixel_lock as PL
+
+    j = np.arange(-PL.HALF_SPAN, PL.HALF_SPAN + 1.0)
+    o = (np.arange(64) + 0.5) / 64 - 0.5
+    ox, oy = [a.ravel() for a in np.meshgrid(o, o)]
+    for tilt in (0.0, np.radians(30)):
+        cs, sn = np.cos(tilt), np.sin(tilt)
+        for width in (0.25, 0.31, 0.45):
+            b = PL._phase_bias(width, tilt)
+            s = np.sqrt(max(width ** 2 - 1 / 12, 0))
+            for k in (0, 9, 23, 40):
+                y0 = k / PL.PHASES - 0.5
+                d = (j[:, None] + oy[None] - y0) * cs - ox[None] * sn          # sub-samples' normal distances
+                v = (ndtr(d / s) if s > 0 else (d > 0)).mean(1)
+                fit = least_squares(lambda p: p[0] + p[1] * ndtr((j - p[2]) * cs / width) - v, [0, 1, y0],
+                                    xtol=1e-14, ftol=1e-14).x
+                assert abs(b[k] - (fit[2] - y0) * cs) < 2e-4, (tilt, width, k, b[k], (fit[2] - y0) * cs)
+            if tilt == 0.0:
+                var0 = PL.edge_offset_var(np.array([width]), np.array([0.0]), np.array([20]))[0]
+                assert abs(var0 - np.mean(b ** 2)) < 0.02 * np.mean(b ** 2)
+                assert PL.edge_offset_var(np.array([width]), np.array([np.radians(10)]), np.array([20]))[0] < 0.1 * var0
 
 
 def test_no_corner_is_not_fitted():

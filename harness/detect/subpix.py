@@ -33,8 +33,13 @@ All corners are solved together by a batched Levenberg-Marquardt on the 12 param
 Jacobian, checked against finite differences in tests/test_subpix.py), each corner independently of
 the others in its batch (a test); the Jacobian and the normal equations are formed only at
 accepted steps, from the terms the trial's model values computed. The corner's standard
-deviation comes from the fit: the sandwich H^-1 (sum_m r_m^2 J_m^T J_m) H^-1, H = J^T J, since
-the noise of a render sits on the edge pixels only.
+deviation (sigma_px, per coordinate) has two parts: the noise, from the sandwich H^-1 (sum_m r_m^2
+J_m^T J_m) H^-1, H = J^T J, since the noise of a render sits on the edge pixels only; and the
+erf profile's pixel locking on a sharp image (pixel_lock.py), a fixed error that no residual shows
+and the noise does not average: an edge that runs within a few degrees of a pixel axis is off by
+up to 0.03 px at any spp (measured on the random suite's renders, 8 renders of each corner and one
+at 256 spp: the error's fixed part was 0.013 px RMS beside 0.016 px of noise, 0.021 px where a
+line runs within 1 deg of an axis, 0.003 px beyond 10 deg).
 A fit that fails (singular, not converged, edge width or contrast implausible, moved away from
 its start) keeps the start position and says so in `ok`.
 """
@@ -44,6 +49,8 @@ import math
 
 import numpy as np
 from scipy.special import ndtr
+
+from .pixel_lock import lock_covariance
 
 WINDOW_SQUARES = 0.75     # pixels within this many squares of the corner along each board axis
 MAX_RADIUS = 30           # ... and within this many px
@@ -282,6 +289,22 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     return out, sigma, ok, info
 
 
+def _edge_rows(p, ox, oy, x0, w):
+    """Per edge of each corner's fit, the pixel rows (columns, for an edge closer to vertical) it
+    crosses inside the window: the extent of the window's pixels within half a pixel of it."""
+    rx, ry = ox - (p[:, 0:1] - x0[:, 0:1]), oy - (p[:, 1:2] - x0[:, 1:2])
+    out = []
+    for phi, kap in ((p[:, 2:3], p[:, 3:4]), (p[:, 4:5], p[:, 5:6])):
+        a_ = np.cos(phi) * rx + np.sin(phi) * ry
+        b_ = -np.sin(phi) * rx + np.cos(phi) * ry
+        near = (w > 0) & (np.abs(a_ + 0.5 * kap * (a_ ** 2 + b_ ** 2)) < 0.5)
+        q = np.where(np.abs(np.sin(phi)) > np.abs(np.cos(phi)), ox, oy)      # the tangent runs along x: columns
+        hi = np.where(near, q, -np.inf).max(1)
+        lo = np.where(near, q, np.inf).min(1)
+        out.append(np.where(near.any(1), hi - lo + 1, 1.0))
+    return out
+
+
 def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid, start=None):
     """Batched Levenberg-Marquardt of the corners of one chunk. The weighted Jacobian (n, P, M) and
     its normal equations are computed once per accepted step: a rejected trial costs only the
@@ -353,7 +376,8 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid, start=None):
         done[ai[(better & (small | rel)) | (lam[ai] > 1e8)]] = True
     # covariance of the corner: the sandwich H^-1 (sum r^2 J^T J) H^-1 with each pixel's own squared
     # residual, since the noise sits on the edge pixels (inside a square a render is exact) and a
-    # single residual variance over the window would understate it where the information comes from
+    # single residual variance over the window would understate it where the information comes from;
+    # plus the pixel locking of the two edges (pixel_lock.py), which the residuals cannot show
     dof = np.maximum(npix - P, 1)
     s2 = cost / np.maximum(wsum * dof / np.maximum(npix, 1), 1e-9)   # weighted residual variance
     Jr = J * r[:, None, :]
@@ -364,8 +388,9 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid, start=None):
     if good.any():
         Hi = np.linalg.pinv(H[good])
         cov[good] = Hi @ Bm[good] @ Hi
+    lock = lock_covariance(p[:, 2], p[:, 4], np.abs(p[:, 6]), *_edge_rows(p, ox, oy, x0, w))
     with np.errstate(invalid="ignore"):          # a negative variance (rank-deficient fit) gives NaN: not ok
-        sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
+        sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1] + lock[:, 0, 0] + lock[:, 1, 1]))
     moved = np.linalg.norm(p[:, :2] - c0, axis=1)
     contrast = np.abs(p[:, 10])
     height = _cell_height(e_i, e_j)
