@@ -8,9 +8,11 @@ The images: scenes/charuco_rim.toml (pancam_like, a ChArUco board at 95-135 degr
 cut by the image circle's rim) rendered once per size with harness.render (cached in
 DIR/data_<size>), --poses boards, seed --seed. For each image, alternated `reps` times each:
 blind detection as `hhcal detect` runs it (the valid region measured from the image, then
-harness.detect.charuco: markers, id checks, edge-model refinement) and cv2.aruco.CharucoDetector
-.detectBoard alone, with OpenCV's default parameters, on the same 8-bit image. Image reading is not
-timed. Accuracy (truth read here only): per zenith bin the visible corners, the found fraction, wrong
+harness.detect.charuco: markers, id checks, edge-model refinement, grid growth) and
+cv2.aruco.CharucoDetector.detectBoard alone, with OpenCV's default parameters, on the same 8-bit
+image: the fastest of the reps in wall-clock seconds and in this process's CPU seconds (all its
+threads; the development machine is shared, so the CPU ratio is the steadier one). Image reading is
+not timed. Accuracy (truth read here only): per zenith bin the visible corners, the found fraction, wrong
 ids (a corner farther than 1 px from its own id's truth, or one not visible), RMS per coordinate
 against truth and the median sigma_px; for OpenCV alone its corners' found fraction and wrong ids.
 Writes bench_charuco.md / .json, charuco_zenith_<size>.csv and .png to DIR.
@@ -75,21 +77,25 @@ def measure(size: int, poses: int, seed: int, reps: int, out: Path) -> dict:
     ds = load_dataset(render_dataset(None, load_scene(rim_scene(size, poses, seed)), out / f"data_{size}",
                                      progress=True))
     board = D.scene_board(ds.scene)
-    ours_s, cv_s, results = [], [], []
+    ours_s, cv_s, ours_cpu, cv_cpu, results = [], [], [], [], []
     cv_wrong = cv_found = 0
     for k, path in enumerate(ds.image_paths):
         img = D.read_image(path)
         img8 = D.to_uint8(img)
-        t_ours, t_cv = [], []
+        t_ours, t_cv, c_ours, c_cv = [], [], [], []
         for _ in range(reps):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = D.detect_blind(img, board, D.measure_valid(img))
             t_ours.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
+            c_ours.append(time.process_time() - c0)
+            t0, c0 = time.perf_counter(), time.process_time()
             ids, uv = opencv_alone(img8, board)
             t_cv.append(time.perf_counter() - t0)
+            c_cv.append(time.process_time() - c0)
         ours_s.append(min(t_ours))
         cv_s.append(min(t_cv))
+        ours_cpu.append(min(c_ours))
+        cv_cpu.append(min(c_cv))
         results.append(res)
         w, f = score(ds.truth[ds.truth["pose"] == int(ds.poses["pose"].iloc[k])], ids, uv)
         cv_wrong += w
@@ -111,6 +117,8 @@ def measure(size: int, poses: int, seed: int, reps: int, out: Path) -> dict:
     m = corners.merge(vis[["pose", "corner", "zenith_deg"]], on=["pose", "corner"])
     return {"size": size, "images": len(results), "ours_s": statistics.median(ours_s),
             "opencv_s": statistics.median(cv_s), "ratio": statistics.median(ours_s) / statistics.median(cv_s),
+            "ours_cpu_s": statistics.median(ours_cpu), "opencv_cpu_s": statistics.median(cv_cpu),
+            "cpu_ratio": statistics.median(ours_cpu) / max(statistics.median(cv_cpu), 1e-9),
             "visible": int(len(vis)), "found": int(len(m)), "wrong_ids": wrong,
             "visible_to_limit": in_limit, "found_to_limit": int((m["zenith_deg"] <= BIN_LIMIT_DEG).sum()),
             "opencv_found": cv_found, "opencv_wrong_ids": cv_wrong,
@@ -119,11 +127,12 @@ def measure(size: int, poses: int, seed: int, reps: int, out: Path) -> dict:
 
 
 def table(rows) -> str:
-    lines = ["| size px | images | ours s/image | cv2 CharucoDetector alone s/image | ratio | visible corners | "
-             f"found (to {BIN_LIMIT_DEG:g} deg) | wrong ids | OpenCV alone found / wrong ids |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| size px | images | ours s/image | cv2 CharucoDetector alone s/image | ratio | CPU s/image ours / cv2 | "
+             f"CPU ratio | visible corners | found (to {BIN_LIMIT_DEG:g} deg) | wrong ids | OpenCV alone found / wrong ids |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['size']} | {r['images']} | {r['ours_s']:.3f} | {r['opencv_s']:.3f} | {r['ratio']:.2f} | "
+                     f"{r['ours_cpu_s']:.3f} / {r['opencv_cpu_s']:.3f} | {r['cpu_ratio']:.1f} | "
                      f"{r['visible']} | {r['found']} ({r['found_to_limit']} of {r['visible_to_limit']}) | "
                      f"{r['wrong_ids']} | {r['opencv_found']} / {r['opencv_wrong_ids']} |")
     for r in rows:

@@ -54,6 +54,7 @@ from .result import ImageResult, empty_result
 from .subpix import refine_edge_model
 
 MARKER_TOL = 0.75           # x the shortest marker side in the image: two predictions closer than this agree
+COINCIDENT_PX = 1.0         # two corners fitted closer than this are one X junction: see _coincident
 UPSAMPLE = 2                # the second marker pass reads the image upsampled this many times
 MIN_MARKERS = 1             # confirmed markers a corner needs beside it
 # cv2.aruco's marker detector, changed from its defaults: the chessboard's black squares are marker
@@ -229,6 +230,7 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     conf = mk.confirmed() if len(mk.ids) else np.zeros(0, bool)
     if (~conf).any():
         notes.append(f"{int((~conf).sum())} markers dropped: no neighbouring marker confirms their id")
+    unconfirmed = _Markers(board, mk.corners[~conf], mk.ids[~conf])
     mk = _Markers(board, mk.corners[conf], mk.ids[conf])
     if len(mk.ids) == 0:
         return empty_result(board, f"{len(mi)} markers found, none with a confirmed id: " + "; ".join(notes), "charuco")
@@ -257,9 +259,24 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     dropped["the edge model did not fit them"] = int((have & ~fitted & ~strayed & ~unlike).sum())
     dropped["fitted more than half a cell from their markers' prediction"] = int(strayed.sum())
     out[~fitted], sigma[~fitted], look[~fitted] = np.nan, np.nan, np.nan
-    out, sigma, look, grown = grow(img, board, out, sigma, look, valid)
+    support = np.isfinite(_corner_predictions(board, mk)[0][..., 0]).sum(1)
+    twin = _coincident(out, support)
+    if twin.any():
+        out[twin], sigma[twin], look[twin] = np.nan, np.nan, np.nan
+        dropped["fitted onto the X junction of another corner"] = int(twin.sum())
+    hint = None
+    if len(unconfirmed.ids):                # where the markers no neighbour confirmed put each corner
+        hp = _corner_predictions(board, unconfirmed)[0]
+        cnt = np.isfinite(hp[..., 0]).sum(1)
+        hint = np.where(cnt[:, None] > 0, np.where(np.isfinite(hp), hp, 0.0).sum(1) / np.maximum(cnt, 1)[:, None], np.nan)
+    out, sigma, look, grown = grow(img, board, out, sigma, look, valid, hint)
     if grown.any():
         notes.append(f"{int(grown.sum())} corners added by grid growth from the corners with certain ids")
+        twin = _coincident(out, np.where(grown, -1, support))      # a grown corner yields to any other
+        out[twin], sigma[twin] = np.nan, np.nan
+        if twin.any():
+            dropped["fitted onto the X junction of another corner"] = dropped.get(
+                "fitted onto the X junction of another corner", 0) + int(twin.sum())
     wild = uncertain(sigma)
     ok_s = np.isfinite(sigma)
     if ok_s.sum() >= 4:     # the mirror of refine.uncertain: a fit far below the image's noise matched its few
@@ -273,6 +290,21 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     if not np.isfinite(out[:, 0]).any():
         return empty_result(board, "no ChArUco corner could be fitted by the edge model: " + "; ".join(notes), "charuco")
     return ImageResult(out, sigma, "charuco+subpix", "", "; ".join(notes))
+
+
+def _coincident(uv: np.ndarray, support: np.ndarray) -> np.ndarray:
+    """(n,) bool: corners fitted within COINCIDENT_PX of another corner, one X junction for two ids
+    (measured: on charuco_rim seed 7 at 2048 px, corner 7 fitted 0.01 px from corner 14, where the
+    one marker beside it, thin at 125 degrees, misstated the cell): of each such group the one
+    corner with more confirmed markers beside it (support) is kept, none where that is a tie."""
+    have = np.nonzero(np.isfinite(uv[:, 0]))[0]
+    out = np.zeros(len(uv), bool)
+    d = np.linalg.norm(uv[have, None] - uv[None, have], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    for a in np.nonzero((d < COINCIDENT_PX).any(1))[0]:
+        group = np.nonzero(d[a] < COINCIDENT_PX)[0]
+        out[have[a]] = not (support[have[a]] > support[have[group]]).all()
+    return out
 
 
 def _corner_predictions(board: CharucoBoard, mk: _Markers):

@@ -11,7 +11,12 @@ parallelograms of three around it, else of the linear extrapolations from two), 
    finds one X junction, point-symmetric at the clean cell's scale, there;
 2. it lies within GATE squares of the prediction along each board axis (the local axes from the
    accepted neighbours): the next corner of the same line is a square away, and it has the other
-   colour order;
+   colour order. Where a decoded marker whose id no neighbouring marker confirmed (charuco rule 2)
+   puts this corner too, its prediction (1-2 px off at the rim, where the lines' extrapolation is
+   off by up to 0.4 square) centres the search, and the fit may lie GATE_HINTED squares from the
+   lines' prediction: the marker's id and the grid's agree, and a wrong id of either would need the
+   other off by about a square as well (the nearest corner of the same colour order lies sqrt 2
+   squares away);
 3. its colour order is this corner's: the quadrant towards +i +j is black where i + j is even
    (scenes.board), measured on the image at PARITY_AT of the clean cell along the diagonals, the
    difference of the two diagonals' means at least half the fits' median contrast;
@@ -31,6 +36,7 @@ from .subpix import grid_axes
 
 GATE = 0.3                  # squares along each board axis between the prediction and the fit
 PARITY_AT = 0.5             # x the clean cell along each diagonal: where the quadrants' colours are read
+GATE_HINTED = 0.5           # ... (as a distance) where a decoded marker put the corner there too (rule 1')
 MAX_ROUNDS = 12
 
 
@@ -75,9 +81,11 @@ def _parity_ok(img, pts, e_i, e_j, ids, nx, contrast) -> np.ndarray:
     return sign * (other - same) >= 0.5 * contrast
 
 
-def grow(img, board, uv, sigma, look, valid=None):
+def grow(img, board, uv, sigma, look, valid=None, hint=None):
     """Corners added next to the accepted ones (module docstring). uv (n, 2), sigma (n,), look (n, 2)
-    (contrast, edge width) of the accepted corners (NaN: none). Returns (uv, sigma, look, added (n,))."""
+    (contrast, edge width) of the accepted corners (NaN: none); hint: optional (n, 2) where a decoded
+    marker whose id no neighbour confirmed puts each corner (NaN: none). Returns (uv, sigma, look,
+    added (n,))."""
     nx, ny = board.inner
     uv, sigma, look = uv.copy(), sigma.copy(), look.copy()
     added = np.zeros(len(uv), bool)
@@ -99,12 +107,15 @@ def grow(img, board, uv, sigma, look, valid=None):
             break
         idx, e_i, e_j, k_i, k_j = idx[ok_axes], e_i[ok_axes], e_j[ok_axes], k_i[ok_axes], k_j[ok_axes]
         m = board.margin
-        fit, sig, ok, lk = search_x_junction(img, pred[idx][:, None], m * e_i, m * e_j, k_i, k_j, valid)
+        hinted = np.zeros(len(idx), bool) if hint is None else np.isfinite(hint[idx, 0])
+        centre = np.where(hinted[:, None], np.nan if hint is None else hint[idx], pred[idx])
+        fit, sig, ok, lk = search_x_junction(img, centre[:, None], m * e_i, m * e_j, k_i, k_j, valid)
         A = np.stack([e_i, e_j], -1)                           # (k, 2, 2) px per square
         off = np.full((len(idx), 2), np.inf)
         good_A = np.abs(np.linalg.det(A)) > 1e-9
         off[good_A] = np.linalg.solve(A[good_A], (fit - pred[idx])[good_A][..., None])[..., 0]
-        ok &= np.isfinite(fit).all(1) & (np.abs(off) <= GATE).all(1)
+        ok &= np.isfinite(fit).all(1) & np.where(hinted, np.linalg.norm(off, axis=1) <= GATE_HINTED,
+                                                 (np.abs(off) <= GATE).all(1))
         con = np.median(look[have, 0])
         ok[ok] = _parity_ok(img, fit[ok], m * e_i[ok], m * e_j[ok], idx[ok], nx, con)
         both = np.concatenate([look[have], lk])
