@@ -27,15 +27,19 @@ is believed, its id must be certain:
 Each corner is then refined by the project's edge model (subpix.refine_edge_model), started from
 OpenCV's corner (and, where that fit fails, from the strongest saddle point within half a cell:
 OpenCV's corner can start several px off at the rim; then from a lattice of starts around it and
-the markers' prediction, charuco_starts.search_x_junction), with the board axes from the markers;
-a fit is kept only where the image is point-symmetric about it at the clean cell's scale
-(charuco_starts.point_symmetric: an X junction, not a square's side meeting a marker's border). The
+the markers' prediction, charuco_starts.search_x_junction, which keeps only fits about which the
+image is point-symmetric at the clean cell's scale: an X junction, not a square's side meeting a
+marker's border), with the board axes from the markers. The
 clean X junction of a ChArUco corner reaches only the white margin between the markers and the
 square's sides ((1 - marker_ratio) / 2 of a square), so the edge model is given the axes of that
 clean cell: its window (subpix.WINDOW_SQUARES of a cell, kept EDGE_MARGIN edge widths from the
-cell's sides) stays off the markers' cells. A corner the edge model cannot fit, or fits with an
-outlying sigma_px (refine.uncertain), is dropped; the note counts every dropped corner by its
-reason, and the corners without a confirmed marker beside them.
+cell's sides) stays off the markers' cells. A corner the edge model cannot fit, fits with a
+contrast or edge width unlike the image's other corners (charuco_starts.unlike_others), fits onto
+another corner's X junction (_coincident), or fits with an outlying sigma_px (refine.uncertain), is
+dropped. The corners that no confirmed marker touches are then grown into from the accepted ones
+along the board's lines (charuco_grow: one X junction near the lines' prediction, with the colour
+order of its id). The note counts every dropped corner by its reason, the corners without a
+confirmed marker beside them, and the grown ones.
 """
 from __future__ import annotations
 
@@ -102,10 +106,10 @@ def charuco_corners(img8: np.ndarray, board: CharucoBoard, marker_corners, marke
     return np.asarray(cc, np.float64).reshape(-1, 2), np.asarray(ci).ravel().astype(int)
 
 
-def _markers_at(img: np.ndarray, board: CharucoBoard):
-    """The markers cv2.aruco decodes in img, and those read from the candidates it rejected: (corners
-    (m, 4, 2), ids (m,), how many came from the rejected)."""
-    mc, mi, rejected = find_markers(to_uint8(img), board)
+def _markers_at(img: np.ndarray, img8: np.ndarray, board: CharucoBoard):
+    """The markers cv2.aruco decodes in img (its 8-bit copy img8), and those read from the candidates
+    it rejected: (corners (m, 4, 2), ids (m,), how many came from the rejected)."""
+    mc, mi, rejected = find_markers(img8, board)
     xc, xi = decode_candidates(img, rejected, board)
     xnew = ~np.isin(xi, mi)
     return np.concatenate([mc, xc[xnew]]), np.concatenate([mi, xi[xnew]]), len(np.unique(xi[xnew]))
@@ -115,10 +119,11 @@ def all_markers(img: np.ndarray, board: CharucoBoard):
     """Markers of the image, then of the image upsampled UPSAMPLE x (the rim's markers are a few px
     a cell: OpenCV's thresholds and cell sampling read more of them there), the second pass adding
     the ids the first did not find: (corners (m, 4, 2) in the image's pixels, ids (m,), notes)."""
-    mc, mi, rej = _markers_at(img, board)
+    img8 = to_uint8(img)
+    mc, mi, rej = _markers_at(img, img8, board)
     notes = [f"{rej} markers read from candidates OpenCV rejected (curved sides)"] if rej else []
     up = cv2.resize(np.asarray(img, np.float32), None, fx=UPSAMPLE, fy=UPSAMPLE, interpolation=cv2.INTER_CUBIC)
-    uc, ui, _ = _markers_at(up, board)
+    uc, ui, _ = _markers_at(up, cv2.resize(img8, None, fx=UPSAMPLE, fy=UPSAMPLE, interpolation=cv2.INTER_CUBIC), board)
     unew = ~np.isin(ui, mi)
     if unew.any():                          # pixel centres: x = (x_up + 0.5) / UPSAMPLE - 0.5
         notes.append(f"{len(np.unique(ui[unew]))} markers read only at {UPSAMPLE}x")

@@ -38,6 +38,7 @@ GATE = 0.3                  # squares along each board axis between the predicti
 PARITY_AT = 0.5             # x the clean cell along each diagonal: where the quadrants' colours are read
 GATE_HINTED = 0.5           # ... (as a distance) where a decoded marker put the corner there too (rule 1')
 MAX_ROUNDS = 12
+RETRY_PX = 0.5              # a corner is searched again only where its prediction moved this far
 
 
 def _predictions(g: np.ndarray) -> np.ndarray:
@@ -89,6 +90,7 @@ def grow(img, board, uv, sigma, look, valid=None, hint=None):
     nx, ny = board.inner
     uv, sigma, look = uv.copy(), sigma.copy(), look.copy()
     added = np.zeros(len(uv), bool)
+    last = np.full((len(uv), 2), np.nan)            # each corner's prediction when it was last searched
     for _ in range(MAX_ROUNDS):
         g = uv.reshape(ny, nx, 2)
         pred = _predictions(g).reshape(-1, 2)
@@ -109,11 +111,18 @@ def grow(img, board, uv, sigma, look, valid=None, hint=None):
         m = board.margin
         hinted = np.zeros(len(idx), bool) if hint is None else np.isfinite(hint[idx, 0])
         centre = np.where(hinted[:, None], np.nan if hint is None else hint[idx], pred[idx])
+        new = ~(np.linalg.norm(pred[idx] - last[idx], axis=1) < RETRY_PX)   # NaN (never searched): new
+        if not new.any():
+            break
+        idx, centre, hinted = idx[new], centre[new], hinted[new]
+        pred_i = pred[idx]
+        e_i, e_j, k_i, k_j = e_i[new], e_j[new], k_i[new], k_j[new]
+        last[idx] = pred_i
         fit, sig, ok, lk = search_x_junction(img, centre[:, None], m * e_i, m * e_j, k_i, k_j, valid)
         A = np.stack([e_i, e_j], -1)                           # (k, 2, 2) px per square
         off = np.full((len(idx), 2), np.inf)
         good_A = np.abs(np.linalg.det(A)) > 1e-9
-        off[good_A] = np.linalg.solve(A[good_A], (fit - pred[idx])[good_A][..., None])[..., 0]
+        off[good_A] = np.linalg.solve(A[good_A], (fit - pred_i)[good_A][..., None])[..., 0]
         ok &= np.isfinite(fit).all(1) & np.where(hinted, np.linalg.norm(off, axis=1) <= GATE_HINTED,
                                                  (np.abs(off) <= GATE).all(1))
         con = np.median(look[have, 0])

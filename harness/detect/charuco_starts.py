@@ -9,12 +9,17 @@ corners lost so, each fitted exactly from its true position). Two searches:
 - saddle_near: the strongest saddle point of the image smoothed at SADDLE_SCALE of the cell;
 - search_x_junction: the edge model started from every point of a 1 px lattice within
   SEARCH_PX of the given points. From such starts it also converges to places that are no
-  corner: the meeting of a square's side with a marker's border, or a marker's own cells (measured:
-  3.4-6.7 px from the corner, point symmetry -0.5 to 0.84 on the rings below, against 0.97-0.99 at
-  every true corner). A fit counts only where the image is point-symmetric about it on rings of
-  RING_FRACTIONS of the clean cell (refine.x_junction_score above X_SYMMETRY), i.e. an X junction
-  of the board's lines at the cell's scale; the corner is taken only where every such fit agrees
-  within AGREE_PX (one X junction there), else it stays unfitted.
+  corner: the meeting of a square's side with a marker's border, or a marker's own cells (measured
+  on the 5 corners of one charuco_rim image that the first starts lost: false fits 3.4-6.7 px from
+  the corner with point symmetry -0.5 to 0.84 on the rings below, the true ones 0.97-0.99; over
+  the fits of seeds 3, 7 and 9, 92% of those on a true corner score above X_SYMMETRY on the inner
+  ring, 98.6% on the outer, so the search gives up some corners rather than take a false one). A
+  fit counts only where the image is point-symmetric about it on rings of RING_FRACTIONS of the
+  clean cell (refine.x_junction_score above X_SYMMETRY), i.e. an X junction of the board's lines
+  at the cell's scale; the corner is taken only where every such fit agrees within AGREE_PX (one X
+  junction there), else it stays unfitted.
+
+unlike_others then judges any fit against the image's other corners (contrast, edge width).
 """
 from __future__ import annotations
 
@@ -25,7 +30,8 @@ from .refine import x_junction_score
 from .subpix import refine_edge_model
 
 SADDLE_SCALE = 0.12         # the saddle search smooths with this x the cell's side (markers' cells blur out)
-SEARCH_PX = 3.0             # search_x_junction: starts on a 1 px lattice within this of each given point
+SEARCH_PX = 3.0             # search_x_junction: starts on a 1 px lattice within this of each given point,
+INNER_PX = 1.5              # ... those within this first
 RING_FRACTIONS = (0.4, 0.7)  # rings, x the clean cell's shortest side, on which an X junction is point-symmetric
 X_SYMMETRY = 0.9            # ... with x_junction_score above this on every ring
 CONTRAST_RATIO = (0.85, 1.2)  # unlike_others: a fit's contrast outside this x the image's median
@@ -78,11 +84,23 @@ def _lattice() -> np.ndarray:
 
 def search_x_junction(img, centres, e_i, e_j, k_i, k_j, valid=None):
     """The edge model from a lattice of starts around each corner's centres (n, c, 2) (NaN rows: none),
-    with its clean cell's axes e_i, e_j (n, 2) and curvatures (module docstring). Returns (uv (n, 2),
-    sigma (n,), ok (n,), look (n, 2): the fit's contrast and edge width): ok where the passing fits agree
-    on one X junction."""
-    n = len(centres)
+    with its clean cell's axes e_i, e_j (n, 2) and curvatures (module docstring): the starts within
+    INNER_PX first, the rest of the lattice only for the corners where none of those passed. Returns
+    (uv (n, 2), sigma (n,), ok (n,), look (n, 2): the fit's contrast and edge width): ok where the
+    passing fits agree on one X junction."""
     off = _lattice()
+    inner = np.hypot(*off.T) <= INNER_PX
+    out, sigma, found, look, any_pass = _search(img, centres, off[inner], e_i, e_j, k_i, k_j, valid)
+    rest = np.nonzero(~any_pass)[0]
+    if len(rest):
+        r = _search(img, np.asarray(centres)[rest], off[~inner], e_i[rest], e_j[rest], k_i[rest], k_j[rest], valid)
+        out[rest], sigma[rest], found[rest], look[rest] = r[:4]
+    return out, sigma, found, look
+
+
+def _search(img, centres, off, e_i, e_j, k_i, k_j, valid):
+    """search_x_junction from the starts centres + off: (uv, sigma, ok, look, any fit passed (n,))."""
+    n = len(centres)
     st = (np.asarray(centres, float)[:, :, None, :] + off[None, None]).reshape(n, -1, 2)   # (n, s, 2)
     s = st.shape[1]
     rep = lambda a: np.repeat(np.asarray(a, float), s, axis=0)  # noqa: E731
@@ -94,7 +112,7 @@ def search_x_junction(img, centres, e_i, e_j, k_i, k_j, valid=None):
     lk = np.full((len(flat), 2), np.nan)
     if use.any():
         f, g, ok, info = refine_edge_model(img, flat[use], rep(e_i)[use], rep(e_j)[use], rep(k_i)[use], rep(k_j)[use],
-                                        valid=valid)
+                                           valid=valid)
         sym = point_symmetric(img, f[ok], rep(e_i)[use][ok], rep(e_j)[use][ok])
         k = np.nonzero(use)[0][np.nonzero(ok)[0][sym]]
         fit[k], sig[k], good[k] = f[ok][sym], g[ok][sym], True
@@ -113,7 +131,7 @@ def search_x_junction(img, centres, e_i, e_j, k_i, k_j, valid=None):
             continue                        # two X junctions within reach: not one corner
         best = np.argmin(np.linalg.norm(p - med, axis=1))
         out[c], sigma[c], found[c], look[c] = p[best], sig[c][good[c]][best], True, lk[c][good[c]][best]
-    return out, sigma, found, look
+    return out, sigma, found, look, good.any(1)
 
 
 def unlike_others(look: np.ndarray) -> np.ndarray:
