@@ -251,6 +251,7 @@ def run(argv=None) -> int:
         try:
             if (a.reuse or (a.only is not None and tag not in a.only)) and (study / "summary.json").is_file():
                 summary = json.loads((study / "summary.json").read_text())
+                rec["read_back"] = True
             else:
                 summary = run_study(c, study, quiet=a.quiet)
         except lm.HhcalError as exc:          # a fit that fails: the corners are still measured
@@ -349,8 +350,9 @@ def markdown(record, bins, mdf, modes, tags, dists, cfg, scene, summary_md="") -
     for r in record:
         state = f"refused: {r['refused']}" if "refused" in r else ""
         if "seconds" in r:
-            state = (f"{r['spp']} spp, {r['seconds']:.0f} s; truth.csv vs chief-ray truth max "
-                     f"{r['truth_csv_vs_chief_max_px']:.2g} px")
+            took = (f"its study {r['study_timings']['total_s']:.0f} s, read back" if r.get("read_back") and
+                    "total_s" in (r.get("study_timings") or {}) else f"{r['seconds']:.0f} s")
+            state = f"{r['spp']} spp, {took}; truth.csv vs chief-ray truth max {r['truth_csv_vs_chief_max_px']:.2g} px"
         if "blur_px" in r:
             state = f"the chief-ray render with a Gaussian blur of {r['blur_px']:g} px, seeded only"
         if "failed" in r:
