@@ -57,7 +57,9 @@ def checks_text(c: dict) -> str:
             f">= {DR.MIN_RATE:.0%}: {'holds' if c['rate_ok'] else 'not met'}; lowest bin {c['whole_rate_min_bin']} deg at "
             f"{c['whole_rate_min']:.1%}). Wrong ids: {c['wrong_ids']} (target 0: "
             f"{'holds' if c['ids_ok'] else 'not met'}). RMS / median sigma_px (bins of >= {DR.MIN_RMS_CORNERS} corners): at most {c['rms_over_sigma_max']:.2f} "
-            f"({c['rms_over_sigma_bin']} deg; target <= {DR.SIGMA_FACTOR}: {'holds' if c['rms_ok'] else 'not met'}). "
+            f"({c['rms_over_sigma_bin']} deg; target <= {DR.SIGMA_FACTOR}: {'holds' if c['rms_ok'] else 'not met'}; "
+            f"against the RMS of sigma_px at most {c['rms_over_sigma_rms_max']:.2f}, RMS(err / sigma_px) at most "
+            f"{c['z_rms_max']:.2f} ({c['z_rms_bin']} deg)). "
             f"Boards cut by the rim: {c['cut_rate']:.1%} of their visible corners found. All visible corners to "
             f"{DR.CHARUCO_TO_DEG:.0f} deg: {c['all_rate_to_charuco_deg']:.1%} found (the ChArUco target >= "
             f"{DR.CHARUCO_MIN_RATE:.0%}: {'holds' if c['charuco_rate_ok'] else 'not met'}).")

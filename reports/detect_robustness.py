@@ -13,11 +13,15 @@ so many cases pool into one table.
 - Per bin of the truth zenith: visible and found corners of whole boards and of cut boards, their
   rates, wrong ids (binned by the nearest truth corner), the RMS per coordinate (SPEC 7,
   sqrt(mean(du^2 + dv^2) / 2)) of the correct detections against truth, the detector's own median
-  sigma_px there, and their ratio.
+  sigma_px there, and their ratio; beside it the RMS of sigma_px (sigma_rms: what the RMS error
+  is, E[err^2] = mean sigma_i^2, where sigma varies over the bin, and the median is not: the
+  median of a right-skewed sigma lies below its RMS), RMS / sigma_rms, and z_rms, the RMS per
+  coordinate of err / sigma_px (1 where every corner's sigma is right).
 
 checks() gives the issue's checks with their numbers: the whole boards' corners found to 120
 degrees (>= 0.95, pooled over the bins), wrong ids (0), RMS <= 1.5x the median sigma_px in every
-bin that holds at least MIN_RMS_CORNERS correct detections; for ChArUco boards, all visible
+bin that holds at least MIN_RMS_CORNERS correct detections (the issue's measure, judged; the
+RMS-of-sigma measures are reported beside it); for ChArUco boards, all visible
 corners (whole and cut boards) found to 125 degrees (>= 0.80). The rates pool whole bins, up to the
 last bin edge at or below the limit: 120 degrees for both with 10-degree bins (the 120-130 bin is
 in the table beside them).
@@ -35,7 +39,8 @@ from common.tables import write_table
 
 WRONG_ID_FRACTION = 0.5
 BIN_COLUMNS = ["zenith_lo", "zenith_hi", "whole_visible", "whole_found", "whole_rate", "cut_visible", "cut_found",
-               "cut_rate", "detected", "wrong_ids", "rms_coord", "sigma_median", "rms_over_sigma"]
+               "cut_rate", "detected", "wrong_ids", "rms_coord", "sigma_median", "rms_over_sigma", "sigma_rms",
+               "rms_over_sigma_rms", "z_rms"]
 RATE_TO_DEG, MIN_RATE, SIGMA_FACTOR = 120.0, 0.95, 1.5
 CHARUCO_TO_DEG, CHARUCO_MIN_RATE = 125.0, 0.80
 MIN_RMS_CORNERS = 20     # bins with fewer correct detections are reported, not judged: with 20 corners (40
@@ -136,6 +141,13 @@ def bin_table(truth: pd.DataFrame, corners: pd.DataFrame, bin_deg: float = 10.0)
         row["rms_coord"] = float(np.sqrt(np.mean(hit["du"] ** 2 + hit["dv"] ** 2) / 2)) if len(hit) else np.nan
         row["sigma_median"] = float(hit["sigma_px"].median()) if len(hit) and "sigma_px" in hit else np.nan
         row["rms_over_sigma"] = row["rms_coord"] / row["sigma_median"] if len(hit) else np.nan
+        if len(hit) and "sigma_px" in hit:
+            s = hit["sigma_px"].to_numpy(dtype=float)
+            row["sigma_rms"] = float(np.sqrt(np.mean(s ** 2)))
+            row["rms_over_sigma_rms"] = row["rms_coord"] / row["sigma_rms"]
+            row["z_rms"] = float(np.sqrt(np.mean((hit["du"] ** 2 + hit["dv"] ** 2) / s ** 2) / 2))
+        else:
+            row["sigma_rms"] = row["rms_over_sigma_rms"] = row["z_rms"] = np.nan
         rows.append(row)
     return pd.DataFrame(rows, columns=BIN_COLUMNS)
 
@@ -177,6 +189,7 @@ def checks(table: pd.DataFrame) -> dict:
     worst = upto.loc[upto["whole_rate"].idxmin()] if len(upto) else None
     have = table[table["detected"] >= MIN_RMS_CORNERS]
     ratio = have.loc[have["rms_over_sigma"].idxmax()] if len(have) else None
+    zmax = have.loc[have["z_rms"].idxmax()] if len(have) and have["z_rms"].notna().any() else None
     cut = table["cut_visible"].sum()
     every = _pooled(table, ("whole", "cut"), CHARUCO_TO_DEG)
     return {
@@ -187,6 +200,9 @@ def checks(table: pd.DataFrame) -> dict:
         "rms_over_sigma_max": float(ratio["rms_over_sigma"]) if ratio is not None else np.nan,
         "rms_over_sigma_bin": f"{ratio['zenith_lo']:.0f}-{ratio['zenith_hi']:.0f}" if ratio is not None else "",
         "rms_ok": bool(ratio is not None and ratio["rms_over_sigma"] <= SIGMA_FACTOR),
+        "rms_over_sigma_rms_max": float(have["rms_over_sigma_rms"].max()) if len(have) else np.nan,
+        "z_rms_max": float(zmax["z_rms"]) if zmax is not None else np.nan,
+        "z_rms_bin": f"{zmax['zenith_lo']:.0f}-{zmax['zenith_hi']:.0f}" if zmax is not None else "",
         "cut_rate": float(table["cut_found"].sum() / cut) if cut else np.nan,
         "all_rate_to_charuco_deg": every, "charuco_rate_ok": bool(every >= CHARUCO_MIN_RATE),
     }
@@ -194,11 +210,13 @@ def checks(table: pd.DataFrame) -> dict:
 
 def markdown(table: pd.DataFrame) -> str:
     lines = ["| zenith (deg) | whole: visible | found | rate | cut: visible | found | rate | wrong ids | RMS px "
-             "| median sigma_px | RMS / sigma |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| median sigma_px | RMS / median sigma | RMS sigma_px | RMS / RMS sigma | RMS(err/sigma) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table.itertuples():
         lines.append(f"| {r.zenith_lo:.0f}-{r.zenith_hi:.0f} | {r.whole_visible} | {r.whole_found} | {r.whole_rate:.2f} | "
                      f"{r.cut_visible} | {r.cut_found} | {r.cut_rate:.2f} | {r.wrong_ids} | {r.rms_coord:.3f} | "
-                     f"{r.sigma_median:.3f} | {r.rms_over_sigma:.2f} |")
+                     f"{r.sigma_median:.3f} | {r.rms_over_sigma:.2f} | {r.sigma_rms:.3f} | {r.rms_over_sigma_rms:.2f} | "
+                     f"{r.z_rms:.2f} |")
     return "\n".join(lines)
 
 
@@ -225,6 +243,7 @@ def plot(table: pd.DataFrame, path, title: str) -> None:
     a1.set_title(title)
     a2.plot(mid, table["rms_coord"], "o-", label="RMS per coordinate vs truth")
     a2.plot(mid, SIGMA_FACTOR * table["sigma_median"], "s:", label=f"{SIGMA_FACTOR}x median reported sigma_px")
+    a2.plot(mid, table["sigma_rms"], "^--", label="RMS of the reported sigma_px")
     a2.set_xlabel("true zenith angle (deg)")
     a2.set_ylabel("px")
     a2.set_ylim(bottom=0)

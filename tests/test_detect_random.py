@@ -165,6 +165,29 @@ def _truth(seed, boards=6):
     return truth_table(lens, scene, generate_poses(scene, lens)).assign(seed=seed)
 
 
+def test_measurement_of_a_sigma_that_varies_within_a_bin(rng):
+    """Errors drawn per corner with its own sigma_px (lognormal, spread 0.5 in log): a detector whose
+    every sigma is right. Per bin of >= 30 corners the RMS error over the RMS of sigma_px and
+    RMS(err / sigma_px) are 1 within the chi-square spread (4 standard errors), while RMS over the
+    median sigma_px (the issue's measure) reads exp(0.5^2) = 1.28 on average: the median of a
+    skewed sigma is not the scale of the RMS error."""
+    truth = pd.concat([_truth(s) for s in (1, 2, 5)], ignore_index=True)
+    det = truth[truth["visible"] == 1][["seed", "pose", "corner", "u", "v"]].copy().reset_index(drop=True)
+    sig = 0.03 * np.exp(0.5 * rng.standard_normal(len(det)))
+    det["u"] += rng.normal(0, 1, len(det)) * sig
+    det["v"] += rng.normal(0, 1, len(det)) * sig
+    det["sigma_px"] = sig
+    tab = DR.bin_table(truth, det)
+    big = tab[tab["detected"] >= 30]
+    assert len(big) >= 3
+    for r in big.itertuples():
+        se = 1 / np.sqrt(2 * 2 * r.detected)
+        assert abs(r.z_rms - 1) < 4 * se, r
+        assert abs(r.rms_over_sigma_rms - 1) < 4 * se * np.sqrt(np.exp(4 * 0.25)), r   # E sigma^4 / (E sigma^2)^2 = e
+    pooled = float(np.sqrt(np.mean((big["rms_over_sigma"] ** 2 * big["detected"]).sum() / big["detected"].sum())))
+    assert pooled > 1.1, big[["detected", "rms_over_sigma", "rms_over_sigma_rms", "z_rms"]]
+
+
 def test_measurement_counts_known_misses_wrong_ids_and_noise(rng):
     truth = pd.concat([_truth(s) for s in (1, 2, 5)], ignore_index=True)
     vis = truth[truth["visible"] == 1].copy()

@@ -29,6 +29,8 @@ N^-1 (beta_1, beta_2) (N: the rows of the two edge normals), independently.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.special import ndtr
 
@@ -120,6 +122,7 @@ def _powers(sigma, alpha):
                   + fy * ((1 - fx) * tab[y0 + 1, x0] + fx * tab[y0 + 1, x0 + 1]))
 
 
+@functools.lru_cache(maxsize=None)
 def row_weights(rows: int) -> np.ndarray:
     """(rows,) weights of the rows j (centred on the corner) in the edge's fitted offset at the
     corner: the model fits each edge's offset, angle and curvature, so the offset at the corner is
@@ -140,15 +143,18 @@ def edge_offset_var(sigma, alpha, rows):
     alpha = np.asarray(alpha, float)
     P = _powers(np.asarray(sigma, float), alpha)
     L = np.maximum(np.round(np.asarray(rows, float)), 1).astype(int)
-    tilt = np.tan(alpha)
-    D2 = np.empty_like(P)
-    m = np.arange(1, HARMONICS + 1)
+    if not len(L):
+        return np.zeros(0)
+    top = int(L.max())
+    W = np.zeros((len(L), top))              # each corner's row weights, padded with zeros
+    J = np.zeros((len(L), top))
     for ell in np.unique(L):
         sel = L == ell
-        w = row_weights(int(ell))
-        j = np.arange(ell) - (ell - 1) / 2.0
-        ph = 2 * np.pi * tilt[sel, None, None] * m[None, :, None] * j[None, None, :]      # (k, M, rows)
-        D2[sel] = (np.cos(ph) @ w) ** 2 + (np.sin(ph) @ w) ** 2
+        W[sel, :ell] = row_weights(int(ell))
+        J[sel, :ell] = np.arange(ell) - (ell - 1) / 2.0
+    m = np.arange(1, HARMONICS + 1)
+    ph = 2 * np.pi * np.tan(alpha)[:, None, None] * m[None, :, None] * J[:, None, :]      # (n, M, rows)
+    D2 = (np.cos(ph) * W[:, None]).sum(-1) ** 2 + (np.sin(ph) * W[:, None]).sum(-1) ** 2
     return (P * D2).sum(-1)
 
 

@@ -289,19 +289,15 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     return out, sigma, ok, info
 
 
-def _edge_rows(p, ox, oy, x0, w):
-    """Per edge of each corner's fit, the pixel rows (columns, for an edge closer to vertical) it
-    crosses inside the window: the extent of the window's pixels within half a pixel of it."""
-    rx, ry = ox - (p[:, 0:1] - x0[:, 0:1]), oy - (p[:, 1:2] - x0[:, 1:2])
+def _edge_rows(e_i, e_j, radius, ws):
+    """Per corner, the pixel rows (columns, for a line closer to vertical) that the lines along e_i
+    and along e_j cross inside the window centred on it: the line's chord through the window (ws
+    squares each way, inside the radius box), projected on the pixel axis it runs along."""
     out = []
-    for phi, kap in ((p[:, 2:3], p[:, 3:4]), (p[:, 4:5], p[:, 5:6])):
-        a_ = np.cos(phi) * rx + np.sin(phi) * ry
-        b_ = -np.sin(phi) * rx + np.cos(phi) * ry
-        near = (w > 0) & (np.abs(a_ + 0.5 * kap * (a_ ** 2 + b_ ** 2)) < 0.5)
-        q = np.where(np.abs(np.sin(phi)) > np.abs(np.cos(phi)), ox, oy)      # the tangent runs along x: columns
-        hi = np.where(near, q, -np.inf).max(1)
-        lo = np.where(near, q, np.inf).min(1)
-        out.append(np.where(near.any(1), hi - lo + 1, 1.0))
+    for e in (e_i, e_j):
+        length = np.linalg.norm(e, axis=1)
+        axis = np.abs(e).max(1) / np.maximum(length, 1e-12)          # cosine to the nearer pixel axis
+        out.append(np.minimum(2 * ws * length * axis, 2 * radius) + 1)
     return out
 
 
@@ -388,7 +384,7 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid, start=None):
     if good.any():
         Hi = np.linalg.pinv(H[good])
         cov[good] = Hi @ Bm[good] @ Hi
-    lock = lock_covariance(p[:, 2], p[:, 4], np.abs(p[:, 6]), *_edge_rows(p, ox, oy, x0, w))
+    lock = lock_covariance(p[:, 2], p[:, 4], np.abs(p[:, 6]), *_edge_rows(e_i, e_j, radius, ws))   # phi1: the line along e_i
     with np.errstate(invalid="ignore"):          # a negative variance (rank-deficient fit) gives NaN: not ok
         sd = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1] + lock[:, 0, 0] + lock[:, 1, 1]))
     moved = np.linalg.norm(p[:, :2] - c0, axis=1)
