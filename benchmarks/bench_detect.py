@@ -19,7 +19,9 @@ checks, subpixel refinement) and
 cv2.findChessboardCornersSB(EXHAUSTIVE | ACCURACY) alone on the same 8-bit image, alternated,
 `reps` times each; the table gives median seconds per image, the ratio, the ratio on the images
 SB finds (the issue's target: at most 1.5; summed seconds over those images, and the range of the
-per-image ratios), and how many boards each found. Image reading is not timed. Prints a markdown table and writes it with a JSON copy to DIR.
+per-image ratios), the same ratios in CPU seconds of this process (steadier than wall time on a
+loaded machine; SB's threads count; a search run in another process, blind.ISOLATE, would not), and
+how many boards each found. Image reading is not timed. Prints a markdown table and writes it with a JSON copy to DIR.
 """
 from __future__ import annotations
 
@@ -128,12 +130,14 @@ def accuracy(size: int, out_dir: Path, boards: int = 8, seed: int | None = None)
 
 
 def _median_time(fn, reps):
-    times, out = [], None
+    """(median wall seconds, median CPU seconds of this process, fn's result) over reps calls."""
+    times, cpu, out = [], [], None
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+        cpu.append(time.process_time() - c0)
+    return statistics.median(times), statistics.median(cpu), out
 
 
 def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
@@ -144,14 +148,17 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
     ds = load_dataset(render_dataset(None, load_scene(bench_scene(size, poses)), out_dir / f"data_{size}",
                                      progress=False))
     board = D.scene_board(ds.scene)
-    ours, sb, found_ours, found_sb, sb_ok = [], [], 0, 0, []
+    ours, sb, cpu_ours, cpu_sb, found_ours, found_sb, sb_ok = [], [], [], [], 0, 0, []
     for i, path in enumerate(ds.image_paths):
         img = D.read_image(path)
         img8 = D.to_uint8(img)
-        t_sb, ok_sb = _median_time(lambda: cv2.findChessboardCornersSB(img8, board.inner, flags=SB_ONLY_FLAGS)[0], reps)
-        t_ours, res = _median_time(lambda: D.detect_blind(img, board, D.measure_valid(img)), reps)
+        t_sb, c_sb, ok_sb = _median_time(lambda: cv2.findChessboardCornersSB(img8, board.inner, flags=SB_ONLY_FLAGS)[0],
+                                         reps)
+        t_ours, c_ours, res = _median_time(lambda: D.detect_blind(img, board, D.measure_valid(img)), reps)
         sb.append(t_sb)
         ours.append(t_ours)
+        cpu_sb.append(c_sb)
+        cpu_ours.append(c_ours)
         found_sb += bool(ok_sb)
         found_ours += res.ok
         sb_ok.append(bool(ok_sb))
@@ -159,21 +166,26 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
               f"SB alone {t_sb:.2f} s ({'found' if ok_sb else 'not found'})", file=sys.stderr, flush=True)
     n = len(ds.image_paths)
     on_sb = [(o, b) for o, b, k in zip(ours, sb, sb_ok) if k]      # the issue's target: images SB finds
+    cpu_on_sb = [(o, b) for o, b, k in zip(cpu_ours, cpu_sb, sb_ok) if k]
     per_image = [o / b for o, b in on_sb]
     return {"size": size, "images": n, "ours_s": statistics.mean(ours), "sb_s": statistics.mean(sb),
             "ratio": statistics.mean(ours) / statistics.mean(sb), "found_ours": found_ours, "found_sb": found_sb,
             "ratio_sb_found": (sum(o for o, _ in on_sb) / sum(b for _, b in on_sb)) if on_sb else float("nan"),
-            "ratio_sb_found_range": [min(per_image), max(per_image)] if per_image else None}
+            "ratio_sb_found_range": [min(per_image), max(per_image)] if per_image else None,
+            "cpu_ratio": sum(cpu_ours) / sum(cpu_sb),
+            "cpu_ratio_sb_found": (sum(o for o, _ in cpu_on_sb) / sum(b for _, b in cpu_on_sb)) if cpu_on_sb else float("nan")}
 
 
 def table(rows) -> str:
     lines = ["| image | images | blind detect (s/img) | findChessboardCornersSB alone (s/img) | ratio | ratio on images SB "
-             "finds (target <= 1.5): all, per image | boards found: ours / SB |", "|---|---|---|---|---|---|---|"]
+             "finds (target <= 1.5): all, per image | CPU ratio: all, on images SB finds | boards found: ours / SB |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rng = r["ratio_sb_found_range"]
         span = f"{rng[0]:.2f}-{rng[1]:.2f}" if rng else "-"
+        cpu = f"{r['cpu_ratio']:.2f}, {r['cpu_ratio_sb_found']:.2f}"
         lines.append(f"| {r['size']} px | {r['images']} | {r['ours_s']:.2f} | {r['sb_s']:.2f} | {r['ratio']:.2f} | "
-                     f"{r['ratio_sb_found']:.2f}, {span} | {r['found_ours']} / {r['found_sb']} |")
+                     f"{r['ratio_sb_found']:.2f}, {span} | {cpu} | {r['found_ours']} / {r['found_sb']} |")
     return "\n".join(lines)
 
 

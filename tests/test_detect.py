@@ -293,16 +293,20 @@ import json, sys
 from harness import detect as D
 from harness.dataset import load_dataset
 from harness.detect import finder_server
-from harness.detect.finders import search
+from harness.detect.finders import FINDERS, search, search_fresh
 
 ds = load_dataset(sys.argv[1])
 board = D.scene_board(ds.scene)
 img8 = [D.to_uint8(D.read_image(p)) for p in ds.image_paths[:20]]
+# the finders in the order that showed the leak (issue 19 put the cheap ones before SB at 2x)
+LEGACY = tuple({f[0]: f for f in FINDERS}[n] for n in ("sb", "sb-clahe", "sb-x2", "classic", "classic-x2", "xgrid", "grow"))
 for im in img8[:19]:
-    search(im, board)                       # in this process: OpenCV's state accumulates
-polluted = search(img8[19], board)          # control: no isolation, after 19 other images
+    search(im, board, LEGACY)               # in this process: OpenCV's state accumulates
+polluted = search(img8[19], board, LEGACY)  # control: no isolation, after 19 other images
+fresh = search_fresh(img8[19], board, LEGACY)    # this process, OpenCV's generator reset (blind detection's way)
 isolated = finder_server.find(img8[19], board)   # a fresh child of the server, same moment
 print(json.dumps({"polluted": [polluted[0] is not None, polluted[1]],
+                  "fresh": [fresh[0] is not None, fresh[1]],
                   "isolated": [isolated[0] is not None, isolated[1]]}))
 """
 
@@ -311,8 +315,9 @@ def test_finders_do_not_depend_on_the_images_searched_before(many_boards):
     """OpenCV's findChessboardCornersSB keeps state between calls in one process (measured with
     opencv 5.1: image 19 of this scene, a fully visible board at 85-134 degrees, is missed when
     images 0-18 were searched before it in the same process and found when searched alone). In a
-    fresh interpreter that has searched images 0-18 itself, the same image is searched twice: in
-    that process (the control, no isolation: missed, the state leaks) and through
+    fresh interpreter that has searched images 0-18 itself, the same image is searched three times: in
+    that process (the control, no isolation: missed, the state leaks), in that process from OpenCV's
+    generator reset (finders.search_fresh, blind detection's way: found) and through
     harness.detect.finder_server, a fresh fork of a server that has searched nothing (found)."""
     import json
 
@@ -320,6 +325,7 @@ def test_finders_do_not_depend_on_the_images_searched_before(many_boards):
     assert p.returncode == 0, p.stderr[-2000:]
     got = json.loads(p.stdout.strip().splitlines()[-1])
     assert got["isolated"][0], f"isolated search missed the board: {got['isolated'][1]}"
+    assert got["fresh"][0], f"the search from the reset generator missed the board: {got['fresh'][1]}"
     assert not got["polluted"][0], ("the control found the board after 19 other images in one process: the state "
                                     "leak no longer reproduces, so this test no longer shows isolation matters")
 

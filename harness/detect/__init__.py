@@ -11,7 +11,7 @@ error). One job per module, imports pointing down this list:
     refine.py         subpixel refinement: cornerSubPix windows from the spacing, then subpix
     grow.py           the grow finder (saddle points linked along board edges)
     finders.py        the board finders, one signature, tried in order (FINDERS, search)
-    finder_server.py  each image searched in a fresh forked process (OpenCV keeps state)
+    finder_server.py  each image searched in a fresh forked process (the reference for search_fresh)
     orient.py         orientation and ids from handedness and square colours; the border check
     result.py         ImageResult: one image's corners and sigma_px, or the reason there are none
     blind.py          blind detection of one image: find, orient, check, refine

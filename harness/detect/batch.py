@@ -9,9 +9,9 @@ bare images are. Seeded detection reads the truth (its start positions) and leav
 outside the truth lens's image circle out of the subpixel fit.
 
 Images are independent: a data set's images are detected by up to MAX_JOBS worker processes
-(workers.py: one BLAS thread each, every one with its own finder server), results in image order and
-identical to a serial run (each image's board search runs in a fresh process either way, see
-finder_server; the rest is the same arithmetic on the same pixels). HHCAL_DETECT_JOBS=N sets the
+(workers.py: one BLAS thread each), results in image order and identical to a serial run (each
+image's board search starts from OpenCV's initial random state either way, see
+finders.search_fresh; the rest is the same arithmetic on the same pixels). HHCAL_DETECT_JOBS=N sets the
 number (1: serial); a process that is itself a pool worker (a sweep cell) detects serially."""
 from __future__ import annotations
 

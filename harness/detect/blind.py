@@ -1,8 +1,8 @@
 """Blind detection of one image: find the board with no knowledge of the truth.
 
 OpenCV's findChessboardCornersSB first (exhaustive + accuracy), then fallbacks where it fails
-(2x upsampling for small squares, local contrast normalisation, the classic
-findChessboardCorners, the grow finder: see finders.FINDERS). The grid is then given the board's
+(local contrast normalisation, the classic findChessboardCorners, the X-junction finder, 2x
+upsampling for small squares, the grow finder: see finders.FINDERS). The grid is then given the board's
 ids (orient), checked, and refined to subpixel (refine). A corner the edge model fails on, or
 fits with a sigma_px above refine.SIGMA_OUTLIER x its image's median (a square cut by the paper's
 edge, glare), is dropped, and the image's report says how many.
@@ -14,7 +14,7 @@ import numpy as np
 from scenes.board import Board
 
 from .charuco import detect_charuco, is_charuco
-from .finders import FINDERS, search
+from .finders import FINDERS, search_fresh
 from .grid import check_rows, grid_handedness, place_missing
 from .images import ImageError, to_uint8
 from .orient import HANDEDNESS, orient_grid
@@ -22,7 +22,7 @@ from .refine import EDGE_SCORE, SIGMA_OUTLIER, is_x_junction, refine_grid, repai
 from .region import outside_image
 from .result import ImageResult, empty_result
 
-ISOLATE = True              # search each image in a fresh process (finder_server): see find_grid
+ISOLATE = False             # True: search each image in a fresh forked process (finder_server): see find_grid
 
 
 def find_grid(img8: np.ndarray, board: Board, finders=FINDERS, valid=None):
@@ -33,13 +33,14 @@ def find_grid(img8: np.ndarray, board: Board, finders=FINDERS, valid=None):
     OpenCV's finders are not history-free: the same image can be found or missed depending on
     which images the process searched before (measured: a render missed by findChessboardCornersSB
     after 19 other images, found when searched alone or after fewer; the same with one thread and
-    OpenCL off). So each image is searched in a process of its own, forked from a server process
-    that has searched nothing (finder_server; ISOLATE): the same image gives the same result
-    whatever came before it."""
+    OpenCL off). The state is OpenCV's random generator, so every search starts from its initial
+    state (finders.search_fresh): the same image gives the same result whatever came before it, the
+    result of a process forked for it from a server that has searched nothing (finder_server,
+    ISOLATE, which cost a fork and the image's transfer per image: issue 19)."""
     if ISOLATE and finders is FINDERS:
         from .finder_server import find
         return find(img8, board, valid)
-    return search(img8, board, finders, valid)
+    return search_fresh(img8, board, finders, valid)
 
 
 def check_span(absent: np.ndarray, board: Board, why: str = "lie past the image's edge or circle") -> None:

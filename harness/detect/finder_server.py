@@ -1,5 +1,7 @@
 """Run the board finders (finders.search) in a fresh process per image, so that one image's result does not
-depend on the images searched before it.
+depend on the images searched before it: the reference that finders.search_fresh (which blind
+detection uses, without a process per image; issue 19) is checked against (tests/test_finder_state.py),
+and blind.ISOLATE's way.
 
 OpenCV's findChessboardCornersSB keeps state between calls inside a process: measured on a render
 of this project, an image was missed after 19 other images had been searched and found when
@@ -62,11 +64,12 @@ def _server():
     return _SERVER
 
 
-def find(img8, board, valid=None):
-    """finders.search(img8, board, valid=valid) run in a fresh child of the server: (grid or None, name)."""
+def find(img8, board, valid=None, names=None):
+    """finders.search(img8, board, valid=valid) run in a fresh child of the server: (grid or None, name);
+    names: only the finders of FINDERS so named, in FINDERS' order (None: all)."""
     srv = _server()
     try:
-        _send(srv.stdin, (img8, board, valid))
+        _send(srv.stdin, (img8, board, valid, names))
         status, value = _recv(srv.stdout)
     except (EOFError, BrokenPipeError, OSError) as exc:
         _stop()
@@ -77,7 +80,7 @@ def find(img8, board, valid=None):
 
 
 def serve(inp, out) -> None:
-    from harness.detect.finders import search       # imports OpenCV; searches nothing here
+    from harness.detect.finders import FINDERS, search      # imports OpenCV; searches nothing here
     while True:
         try:
             request = _recv(inp)
@@ -87,8 +90,9 @@ def serve(inp, out) -> None:
         if pid == 0:                                # child: search, answer, exit
             try:
                 try:
-                    img8, board, valid = request
-                    reply = ("ok", search(img8, board, valid=valid))
+                    img8, board, valid, names = request
+                    chosen = FINDERS if names is None else tuple(f for f in FINDERS if f[0] in names)
+                    reply = ("ok", search(img8, board, chosen, valid))
                 except Exception as exc:            # noqa: BLE001 - reported to the caller
                     reply = ("error", f"{type(exc).__name__}: {exc}")
                 _send(out, reply)

@@ -72,25 +72,29 @@ def upsampled(finder, factor=2):
     return run
 
 
-# (name, preprocessing, finder): tried in order until one finds the whole grid
+# (name, preprocessing, finder): tried in order until one finds the whole grid. SB at 2x (about 4.5
+# SB runs) comes after the cheaper fallbacks (issue 19: it ran before them on every image SB missed);
+# the others keep their order, so a board keeps its finder, and its corners, unless SB at 2x found
+# it before and now a cheaper finder does first.
 FINDERS = (
     ("sb", None, sb),
     ("sb-clahe", clahe, sb),
-    ("sb-x2", None, upsampled(sb)),
     ("classic", None, classic),
     ("classic-x2", clahe, upsampled(classic)),
     ("xgrid", None, xgrid_finder),      # X junctions one by one, grid from their own lines (xcorners, xgrid)
+    ("sb-x2", None, upsampled(sb)),
     ("grow", None, grow_finder),
 )
 XGRID = ("xgrid", None, xgrid_finder)
 
 
 def with_xgrid(finders=FINDERS):
-    """The finders with the X-junction finder in its place (before the grow finder, else last)."""
+    """The finders with the X-junction finder in its place (before SB at 2x, else before the grow
+    finder, else last)."""
     names = [f[0] for f in finders]
     if "xgrid" in names:
         return tuple(finders)
-    k = names.index("grow") if "grow" in names else len(finders)
+    k = next((names.index(n) for n in ("sb-x2", "grow") if n in names), len(finders))
     return tuple(finders[:k]) + (XGRID,) + tuple(finders[k:])
 
 
@@ -112,7 +116,8 @@ def grid_fault(grid: np.ndarray) -> str:
 
 def search(img8: np.ndarray, board, finders=FINDERS, valid=None):
     """First finder that returns the full nx x ny grid: (grid (ny, nx, 2), name), or (None, what was
-    tried and what the finders saw). In this process: see finder_server for the isolated search."""
+    tried and what the finders saw). From OpenCV's random state as this process left it: see
+    search_fresh, which blind detection uses."""
     nx, ny = board.inner
     reasons = []
     for name, pre, finder in finders:
@@ -126,3 +131,15 @@ def search(img8: np.ndarray, board, finders=FINDERS, valid=None):
         if found.reason:
             reasons.append(found.reason)
     return None, "+".join(n for n, _, _ in finders) + "".join(f"; {r}" for r in reasons)
+
+
+def search_fresh(img8: np.ndarray, board, finders=FINDERS, valid=None):
+    """search from OpenCV's initial random state, so that the result does not depend on what this
+    process searched before. findChessboardCornersSB draws from cv::theRNG(), the calling thread's
+    random generator, which every call shares (measured: a call advances it): after other images a
+    board can be missed that a fresh process finds (tests/test_detect.py). setRNGSeed(0)
+    gives the calling thread's generator the state a new thread starts with (0xffffffff), so the
+    search is that of a fresh process: the same grids as one forked from a server that has searched
+    nothing (finder_server, the reference; tests/test_finder_state.py), without the fork."""
+    cv2.setRNGSeed(0)
+    return search(img8, board, finders, valid)

@@ -4,8 +4,8 @@ re-imported, and with one BLAS thread each), results handed back in image order.
 
 A worker gets its task (batch.BlindTask or SeededTask: the board and what detection needs) once,
 then (index, path) requests, and answers each with ("ok", ImageResult) or ("error", exception).
-Images are independent and each image's board search runs in a fresh process of the worker's own
-finder server (finder_server), so the results are those of a serial run.
+Images are independent and each image's board search starts from OpenCV's initial random state
+(finders.search_fresh), so the results are those of a serial run.
 """
 from __future__ import annotations
 
