@@ -318,7 +318,8 @@ def run(argv=None) -> int:
         if len(tags) > 1:
             rep.plot_bias_vs_zenith(bins[bins["tag"] != "chief"], out / f"aperture_minus_chief_{mode}.png", mode,
                                     column="vs_chief_r")
-        fields = {t: rep.bias_field(err[(err["tag"] == t) & (err["mode"] == mode)], chief.image_size) for t in tags}
+        fields = {t: rep.bias_field(err[(err["tag"] == t) & (err["mode"] == mode)], chief.image_size) for t in tags
+                  if ((err["tag"] == t) & (err["mode"] == mode)).any()}      # the blur control: seeded only
         rep.plot_bias_field(fields, chief.image_size, chief.center, out / f"bias_field_{mode}.png",
                             f"{mode} corners minus the chief-ray truth: grid-cell means, all boards")
     for model, cv in curves.items():

@@ -103,11 +103,17 @@ def plot_bias_vs_zenith(bins: pd.DataFrame, path, mode: str = "seeded", column: 
     dists = ["all"] + sorted(d for d in b["distance"].unique() if d != "all")
     fig, axes = plt.subplots(1, len(dists), figsize=(4.2 * len(dists), 3.8), sharey=True, squeeze=False)
     sem = {"bias_r": "sem_r", "bias_t": "sem_t", "vs_chief_r": "vs_chief_sem_r"}[column]
+    # one colour and place per configuration in every figure: chief, then the f-numbers from the smallest
+    # aperture down, then the others (the blur control), whichever of them this table has
+    ap = sorted({float(f) for f in b["f_number"].dropna()}, reverse=True)
+    rank = {t: (0 if t == "chief" else 1 + ap.index(float(f)) if pd.notna(f) else 1 + len(ap))
+            for t, f in b.groupby("tag")["f_number"].first().items()}
     for ax, dist in zip(axes[0], dists):
-        for i, (tag, g) in enumerate(b[b["distance"] == dist].groupby("tag", sort=False)):
+        for tag, g in sorted(b[b["distance"] == dist].groupby("tag"), key=lambda tg: (rank[tg[0]], tg[0])):
             mid = 0.5 * (g["zenith_lo"] + g["zenith_hi"])
+            i = rank[tag]
             line = ax.errorbar(mid + 0.6 * (i - 1.5), g[column], yerr=g[sem], marker="o", ms=3, lw=1.2, capsize=2,
-                               label=tag)
+                               label=tag, color=f"C{i}")
             if "predicted_r" in g and column != "bias_t" and g["predicted_r"].notna().any():
                 ax.plot(mid, g["predicted_r"], ls="--", lw=1, color=line[0].get_color(),
                         label=f"{tag}: bundle centroid")
