@@ -61,12 +61,12 @@ bench-study: $(STAMP)
 bench-aperture: $(STAMP)
 	$(PY) -m benchmarks.bench_aperture
 
-# issue 17 part 3: the aperture-bias study on the traced Nikkor (scenes/nikkor_aperture.toml; needs
-# ../shared); about 1 h on 2 cores (57 min at a load of 17-23)
 # issue 17 part 4: the traced Nikkor's lateral colour (C, d, F) and seeded corners of an RGB render
 bench-colour: $(STAMP)
 	$(PY) -m benchmarks.bench_colour --rules --timing
 
+# issue 17 part 3: the aperture-bias study on the traced Nikkor (scenes/nikkor_aperture.toml; needs
+# ../shared); about 1 h on 2 cores (57 min at a load of 17-23)
 aperture-study: $(STAMP)
 	$(PY) -m benchmarks.bench_aperture_study --out reports/out/aperture --f-numbers 11 5.6 2.8 --blur-control 0.7 --refit-seeded
 
