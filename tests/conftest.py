@@ -51,7 +51,9 @@ def pytest_collection_modifyitems(config, items):
 def pytest_runtest_protocol(item, nextitem):
     """With $HHCAL_TEST_CPU_LOG set: one JSON line per test (setup, call and teardown together) with its
     wall and CPU seconds, this process's and its finished children's (the suite's profile by file, in
-    CPU seconds that a busy machine does not inflate). Off otherwise."""
+    CPU seconds that a busy machine does not inflate), and the board-finder server's (cpu_finder:
+    detection in this process searches each image in a fork of a server that lives until the process
+    ends, so its CPU would otherwise show in no test). Off otherwise."""
     log = os.environ.get("HHCAL_TEST_CPU_LOG")
     if not log:
         return (yield)
@@ -63,15 +65,36 @@ def pytest_runtest_protocol(item, nextitem):
         own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
 
-    w0, (c0, k0) = time.perf_counter(), cpu()
+    w0, (c0, k0), f0 = time.perf_counter(), cpu(), _finder_server_cpu()
     try:
         return (yield)
     finally:
         c1, k1 = cpu()
+        f1 = _finder_server_cpu()
+        # the same server: its CPU since; one started: all of its; one stopped (reaped, so its whole life is
+        # in cpu_children): less what earlier tests were given. Each case is f1 - f0.
+        finder = f1[1] - f0[1]
         rec = {"test": item.nodeid, "file": Path(str(item.fspath)).name, "wall": time.perf_counter() - w0,
-               "cpu": c1 - c0, "cpu_children": k1 - k0, "worker": os.environ.get("PYTEST_XDIST_WORKER", "-")}
+               "cpu": c1 - c0, "cpu_children": k1 - k0, "cpu_finder": finder,
+               "worker": os.environ.get("PYTEST_XDIST_WORKER", "-")}
         with open(log, "a") as f:
             f.write(json.dumps(rec) + "\n")
+
+
+def _finder_server_cpu():
+    """(pid, CPU seconds) of this process's board-finder server (harness.detect.finder_server) and its
+    reaped children, the per-image forks (/proc/PID/stat: utime, stime, cutime, cstime); (None, 0.0)
+    when none runs."""
+    import sys
+
+    srv = getattr(sys.modules.get("harness.detect.finder_server"), "_SERVER", None)
+    if srv is None or srv.poll() is not None:
+        return None, 0.0
+    try:
+        fields = Path(f"/proc/{srv.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None, 0.0
+    return srv.pid, sum(int(fields[i]) for i in (11, 12, 13, 14)) / os.sysconf("SC_CLK_TCK")
 
 
 @pytest.fixture
