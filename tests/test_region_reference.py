@@ -1,5 +1,6 @@
-"""region.measure_valid (OpenCV's connected components and erosion, issue 19: 3-5x cheaper) against a
-second code path: the same rule written with scipy.ndimage, on random images seeded per case."""
+"""region.measure_valid (OpenCV's connected components and erosion, issue 19: 1.1-1.4x cheaper in CPU
+at 1024-2048 px) against a second code path: the same rule written with scipy.ndimage, on random
+images seeded per case."""
 from __future__ import annotations
 
 import numpy as np
