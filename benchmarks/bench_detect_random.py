@@ -13,7 +13,8 @@ boards), rendered at --spp into DIR/cases/seed_<s> (charuco_<s>; cached: a secon
 detects) and detected blind. Pooled over the seeds
 (reports.detect_robustness): per bin the detection rate of the visible corners of whole boards and
 of boards cut by the rim, wrong ids, RMS per coordinate against truth beside the detector's median
-sigma_px; then the issue's checks with their numbers.
+sigma_px (the issue's measure), the RMS of sigma_px and RMS(err / sigma_px); then the issue's
+checks with their numbers.
 
 Writes DIR/detect_random.csv + .png (the bin table), DIR/detect_random_boards.csv (one row per
 board: whole or cut, corners visible / found, wrong ids, the detector's reason), DIR/cases.csv
