@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	@bash .ci/system-deps.sh
 	@test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q --no-compile -e '.[test]'
 	@touch $(STAMP)
 
 # on both cores (pytest-xdist, issue 19): tests sharing a module fixture run in one worker (tests/conftest.py)
