@@ -303,9 +303,9 @@ def test_charuco_corners_never_mislabelled(charuco_suite):
     assert tab["wrong_ids"].sum() == 0, _table_text(tab)
 
 
-@pytest.mark.xfail(strict=True, reason="measured with HEAD's detector (67b4d8b: ChArUco detection of d350ca0, "
-                   "ad42967, 67b4d8b) on CHARUCO_SEEDS: 44 of the 69 visible corners found to 125 deg (0.64; whole "
-                   "boards 21 of 30, boards cut by the rim 23 of 39), 0 wrong ids")
+@pytest.mark.xfail(strict=True, reason="measured with the ChArUco detector of edb8ff9 (lattice starts, 2x marker "
+                   "pass, grid growth) on CHARUCO_SEEDS: 46 of the 69 visible corners found to 125 deg (0.67; 0.64 "
+                   "before them; whole boards 23 of 30, boards cut by the rim 23 of 39), 0 wrong ids")
 def test_charuco_corners_found_to_125_deg(charuco_suite):
     """ChArUco boards: >= 80% of the visible corners (boards whole or cut by the rim) found to 125 deg."""
     tab, _ = charuco_suite
