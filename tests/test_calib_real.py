@@ -200,8 +200,8 @@ def test_fisheye190_central_fit_centre_and_zenith(fisheye190):
 
 def test_fisheye190_central_fit_rms(fisheye190):
     """Better than OpenCV's own corners through the same calibrator (measured 0.42 px per point on the
-    3 views findChessboardCornersSB finds, 0.80 after cv2.cornerSubPix). Measured 0.3206 px per point
-    since 5c02641 (the edge model's warm-started re-centred passes; bisected), 0.2955 before it:
+    3 views findChessboardCornersSB finds, 0.80 after cv2.cornerSubPix). Measured 0.2955 px per point
+    (0.3206 while the edge model's re-centred passes were warm-started, 5c02641 to 04e8fc2):
     1.08 with cornerSubPix corners (the overexposed white squares spill over the black ones, so the
     black squares do not touch), 0.325 with the edge model's
     bloom term, 0.2955 once the corners whose fitted sigma_px is above 5x their image's median

@@ -293,17 +293,3 @@ def test_a_corner_fit_does_not_depend_on_the_corners_batched_with_it():
         assert abs(alone[1][0] - together[1][k]) < 1e-9 * together[1][k]
 
 
-def test_a_fit_started_from_its_own_answer_stays_there():
-    """The later passes of refine_edge_model start from the previous pass's fit (warm start): on the
-    same window, a fit started from a converged fit's parameters stays within 2e-5 px of it (the
-    solver's step tolerance is 1e-5 px) of the cold fit from the grid's guess 0.3-0.6 px away, in
-    fewer iterations: the warm start changes the cost, not the answer."""
-    rng = np.random.default_rng(12)
-    for img, c, (e_i, e_j), start in _random_junctions(rng, 5):
-        args = (e_i, e_j, np.zeros(1), np.zeros(1), np.array([20.0]), np.array([0.75]), None)
-        cold = S._fit(img, start[None], *args)
-        assert cold[2][0]
-        warm = S._fit(img, start[None], *args, start=cold[4])
-        assert warm[2][0]
-        assert np.linalg.norm(warm[0][0] - cold[0][0]) < 2e-5
-        assert warm[3]["iterations"][0] < cold[3]["iterations"][0]

@@ -25,9 +25,12 @@ no local scale: only the lines. The fit uses the pixels whose board coordinates 
 local grid: one square along each board axis) lie within WINDOW_SQUARES of the corner, so
 no other line of the board enters it (a window kept EDGE_MARGIN edge widths from the next lines),
 capped at MAX_RADIUS px, and centred on the fitted corner (refitted until it moves less than
-RECENTRE_PX: a window centred elsewhere would weigh the two sides of the corner unequally; each
-refit starts from the previous fit's lines, edge width and bloom, so it takes 1-2 steps instead of
-6: the same answer to the solver's 1e-5 px tolerance at a third of the cost).
+RECENTRE_PX: a window centred elsewhere would weigh the two sides of the corner unequally). Each
+refit starts afresh from the grid's lines: started from the previous fit's lines (and edge width and
+bloom) it took 1-2 steps instead of 6 and gave the same corners on renders (5e-6 px), but on the
+overexposed Fisheye190deg photos it ended elsewhere, and their calibration went from 0.2955 to
+0.3206 px per point (bisected to 5c02641); the cold start costs about 1.3x in the fits, 3% of
+blind detection.
 
 All corners are solved together by a batched Levenberg-Marquardt on the 12 parameters (analytic
 Jacobian, checked against finite differences in tests/test_subpix.py), each corner independently of
@@ -259,15 +262,13 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     height = _cell_height(e_i, e_j)
     todo = idx
     centre = uv.copy()
-    start = np.full((n, P), np.nan)        # a corner fitted in the previous pass starts from that fit
     for _pass in range(MAX_PASSES):
         ext = ws * (np.abs(e_i) + np.abs(e_j)).max(1)
         radius = np.clip(np.ceil(ext), MIN_RADIUS, MAX_RADIUS)
         order = todo[np.argsort(radius[todo], kind="stable")]
         for sel in _chunks(order, radius, chunk):
-            res = _fit(img, centre[sel], e_i[sel], e_j[sel], kappa_i[sel], kappa_j[sel], radius[sel], ws[sel], valid,
-                       start[sel])
-            out[sel], sigma[sel], ok[sel], start[sel] = res[0], res[1], res[2], res[4]
+            res = _fit(img, centre[sel], e_i[sel], e_j[sel], kappa_i[sel], kappa_j[sel], radius[sel], ws[sel], valid)
+            out[sel], sigma[sel], ok[sel] = res[0], res[1], res[2]
             for k, v in res[3].items():
                 info[k][sel] = v
             info["radius"][sel] = radius[sel]
@@ -301,13 +302,10 @@ def _edge_rows(e_i, e_j, radius, ws):
     return out
 
 
-def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid, start=None):
+def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     """Batched Levenberg-Marquardt of the corners of one chunk. The weighted Jacobian (n, P, M) and
     its normal equations are computed once per accepted step: a rejected trial costs only the
     model's values, and a corner's H and gradient stay as they were until its step is accepted.
-    start: optional (n, P) parameters of an earlier fit of each corner (NaN rows: none), whose
-    geometry (corner, lines, edge width, bloom) the fit starts from instead of the grid's, the window
-    being centred on that corner (the linear terms are solved again for the new window).
     Returns (uv, sigma_px, ok, info, parameters: NaN rows where not ok)."""
     n = len(c0)
     ox, oy, x0, vals, w = _patches(img, c0, e_i, e_j, radius, ws, valid)
@@ -320,10 +318,6 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid, start=None):
     p[:, 0:2] = c0
     p[:, 2], p[:, 3], p[:, 4], p[:, 5] = phi_i, k_i, phi_j, k_j
     p[:, 6] = 0.7
-    if start is not None:
-        warm = np.isfinite(start).all(1)
-        geo = [0, 1, 2, 3, 4, 5, 6, 11]
-        p[np.ix_(warm, geo)] = start[np.ix_(warm, geo)]
     # linear parameters (m, g, a) by least squares for the starting geometry (rows 1, ox, oy, B)
     _, J = _model(p, ox, oy, x0, True, w)
     L = J[:, 7:11]
