@@ -10,7 +10,10 @@ so each view gives (r11, r12, r21, r22, t1, t2) up to scale (smallest singular v
 orthonormality gives r31, r32 up to a sign; the other two rows are then linear in the
 polynomial a0, a2..aN (a1 = 0, as OCamCalib) shared by all views and one t3 per view.
 The distortion centre is found by a coarse-to-fine grid search on the linear solution's
-angular error. Everything is vectorised over views (batched 6x6 eigenproblems).
+angular error. Everything is vectorised over views (batched 6x6 eigenproblems) and over the
+candidate centres of a search level (issue 19: one batch of candidates, the numbers of each
+the same, bit for bit, as when they are taken one by one; the winner's rotations alone become
+Rodrigues vectors).
 
 The search starts from two places: the declared image's centre and a centre computed from the
 corners alone (radial_center), so that a wrong but plausible --image-size cannot steer it: with
@@ -55,15 +58,37 @@ def _view_total(view, values, K):
     return Groups(view, K).total(values)
 
 
-def _partial_extrinsics(view, Xb, x, y, K):
-    """(r11, r12, r21, r22, t1, t2) per view, scale |r1| = |r2| = 1 once r31, r32 are found."""
+class _Batch:
+    """Per-view sums for C centre candidates at once, (C, n, ...) -> (C, K, ...).
+
+    Candidate c's view k is group c K + k of one calib.blocks.Groups, so every sum runs over the
+    same rows in the same order as _view_sums of that candidate alone: the same numbers, bit for
+    bit, in one sparse product instead of C."""
+
+    def __init__(self, view, K, C):
+        self.C, self.K = C, K
+        self.groups = Groups((np.arange(C)[:, None] * K + view[None, :]).ravel(), C * K)
+
+    def gram(self, A):
+        C, n, a = A.shape
+        return self.groups.gram(A.reshape(C * n, a)).reshape(C, self.K, a, a)
+
+    def total(self, v):
+        C, n = v.shape
+        return self.groups.total(v.reshape(C * n)).reshape(C, self.K)
+
+
+def _partial_extrinsics(batch, view, Xb, x, y):
+    """(r11, r12, r21, r22, t1, t2, r31, r32) (C, K, 8) per candidate and view, scale |r1| = |r2| = 1.
+
+    x, y: (C, n) ideal coordinates of each candidate centre."""
     s = np.max(np.abs(Xb[:, :2])) or 1.0
     X, Y = Xb[:, 0] / s, Xb[:, 1] / s
-    A = np.stack([-y * X, -y * Y, x * X, x * Y, -y, x], axis=1)
-    A /= np.linalg.norm(A, axis=1, keepdims=True) + 1e-300
-    _, vecs = np.linalg.eigh(_view_sums(view, A, K))
-    h = vecs[:, :, 0]                                   # (K, 6) smallest eigenvector
-    r11, r12, r21, r22, t1, t2 = h.T
+    A = np.stack([-y * X, -y * Y, x * X, x * Y, -y, x], axis=-1)
+    A /= np.linalg.norm(A, axis=-1, keepdims=True) + 1e-300
+    _, vecs = np.linalg.eigh(batch.gram(A))
+    h = vecs[..., 0]                                    # (C, K, 6) smallest eigenvector
+    r11, r12, r21, r22, t1, t2 = np.moveaxis(h, -1, 0)
     t1, t2 = t1 * s, t2 * s
     # r31, r32 from r1 . r2 = 0 and |r1| = |r2|
     Aa, Bb, Cc = r11 ** 2 + r21 ** 2, r12 ** 2 + r22 ** 2, r11 * r12 + r21 * r22
@@ -73,59 +98,115 @@ def _partial_extrinsics(view, Xb, x, y, K):
     r32sq = np.maximum(r31sq + dBA, 0.0)
     r32 = np.where(r31 > 1e-12 * np.sqrt(Aa + Bb), -Cc / np.where(r31 > 0, r31, 1), np.sqrt(r32sq))
     lam = 1.0 / np.sqrt(Aa + r31 ** 2)
-    M = np.stack([r11, r12, r21, r22, t1, t2, r31, r32], axis=1) * lam[:, None]
+    M = np.stack([r11, r12, r21, r22, t1, t2, r31, r32], axis=-1) * lam[..., None]
     # overall sign: each point's (Px, Py) must point along its pixel's (x, y)
-    Px = M[view, 0] * Xb[:, 0] + M[view, 1] * Xb[:, 1] + M[view, 4]
-    Py = M[view, 2] * Xb[:, 0] + M[view, 3] * Xb[:, 1] + M[view, 5]
-    agree = _view_total(view, x * Px + y * Py, K)
-    return M * np.where(agree < 0, -1.0, 1.0)[:, None]
+    m = M[:, view]
+    Px = m[..., 0] * Xb[:, 0] + m[..., 1] * Xb[:, 1] + m[..., 4]
+    Py = m[..., 2] * Xb[:, 0] + m[..., 3] * Xb[:, 1] + m[..., 5]
+    agree = batch.total(x * Px + y * Py)
+    return M * np.where(agree < 0, -1.0, 1.0)[..., None]
 
 
 def _poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale):
-    """Linear equations in (a0, a2..aN [scaled], t3 per view) of the two remaining rows."""
+    """Linear equations in (a0, a2..aN [scaled], t3 per view) of the two remaining rows, (C, n, ...)."""
     X, Y = Xb[:, 0], Xb[:, 1]
-    m = M[view]
-    C = m[:, 0] * X + m[:, 1] * Y + m[:, 4]
-    B = m[:, 2] * X + m[:, 3] * Y + m[:, 5]
-    D = sign[view] * (m[:, 6] * X + m[:, 7] * Y)
-    pw = np.stack([np.ones_like(rho)] + [(rho / rho_scale) ** i for i in range(2, order + 1)], axis=1)
+    m = M[:, view]
+    C = m[..., 0] * X + m[..., 1] * Y + m[..., 4]
+    B = m[..., 2] * X + m[..., 3] * Y + m[..., 5]
+    D = sign[:, view] * (m[..., 6] * X + m[..., 7] * Y)
+    rs = rho / rho_scale[:, None]
+    pw = np.stack([np.ones_like(rho)] + [rs ** i for i in range(2, order + 1)], axis=-1)
     # y (D + t3) + f B = 0  and  -f C - x (D + t3) = 0,  f = sum a_i rho^i
-    rows1, rhs1 = np.hstack([B[:, None] * pw, y[:, None]]), -y * D
-    rows2, rhs2 = np.hstack([-C[:, None] * pw, -x[:, None]]), x * D
+    rows1, rhs1 = np.concatenate([B[..., None] * pw, y[..., None]], axis=-1), -y * D
+    rows2, rhs2 = np.concatenate([-C[..., None] * pw, -x[..., None]], axis=-1), x * D
     return rows1, rhs1, rows2, rhs2
 
 
-def _choose_signs(view, Xb, x, y, rho, M, K, rho_scale):
-    """Per view, the r3 sign whose own low-order fit has a0 < 0 and the smaller residual."""
-    best = np.ones(K)
-    cost = np.full((2, K), np.inf)
-    for j, sgn in enumerate((1.0, -1.0)):
-        sign = np.full(K, sgn)
-        r1, b1, r2, b2 = _poly_rows(view, Xb, x, y, rho, M, sign, 2, rho_scale)
-        S = _view_sums(view, np.hstack([r1, b1[:, None]]), K) + _view_sums(view, np.hstack([r2, b2[:, None]]), K)
-        N, g = S[:, :-1, :-1], S[:, :-1, -1]
-        try:
-            sol = np.linalg.solve(N + 1e-12 * np.eye(3) * np.trace(N, axis1=1, axis2=2)[:, None, None], g[:, :, None])[..., 0]
-        except np.linalg.LinAlgError:
-            continue
-        res = S[:, -1, -1] - 2 * np.einsum("ki,ki->k", sol, g) + np.einsum("ki,kij,kj->k", sol, N, sol)
-        cost[j] = np.where(sol[:, 0] < 0, res, np.inf)
-    best[cost[1] < cost[0]] = -1.0
+def _sums(batch, r1, b1, r2, b2):
+    """(C, K, m + 1, m + 1): both rows' [equations | rhs] summed over each view."""
+    return batch.gram(np.concatenate([r1, b1[..., None]], axis=-1)) + \
+        batch.gram(np.concatenate([r2, b2[..., None]], axis=-1))
+
+
+def _choose_signs(batch, view, Xb, x, y, rho, M, rho_scale):
+    """Per candidate and view, the r3 sign whose own low-order fit has a0 < 0 and the smaller residual.
+
+    The other sign only negates the right-hand side, so its sums are those of sign +1 with the
+    rhs row and column negated (exactly: every product and sum changes sign alone)."""
+    C, K = M.shape[:2]
+    S = _sums(batch, *_poly_rows(view, Xb, x, y, rho, M, np.ones((C, K)), 2, rho_scale))
+    Sm = S.copy()
+    Sm[..., -1, :-1] *= -1.0
+    Sm[..., :-1, -1] *= -1.0
+    best = np.ones((C, K))
+    for c in range(C):
+        cost = np.full((2, K), np.inf)
+        for j, Sj in enumerate((S[c], Sm[c])):
+            N, g = Sj[:, :-1, :-1], Sj[:, :-1, -1]
+            try:
+                sol = np.linalg.solve(N + 1e-12 * np.eye(3) * np.trace(N, axis1=1, axis2=2)[:, None, None],
+                                      g[:, :, None])[..., 0]
+            except np.linalg.LinAlgError:
+                continue
+            res = Sj[:, -1, -1] - 2 * np.einsum("ki,ki->k", sol, g) + np.einsum("ki,kij,kj->k", sol, N, sol)
+            cost[j] = np.where(sol[:, 0] < 0, res, np.inf)
+        best[c, cost[1] < cost[0]] = -1.0
     return best
 
 
-def linear_init(view, Xb, uv, center, order, K, sign=None) -> CentralInit | None:
-    """Scaramuzza's linear estimate for one centre guess; None when no consistent solution."""
-    x, y = uv[:, 0] - center[0], uv[:, 1] - center[1]
+@dataclass
+class _Candidate:
+    center: np.ndarray
+    poly: np.ndarray
+    R: np.ndarray               # (K, 3, 3): rotations, turned into Rodrigues vectors for the one kept
+    tvecs: np.ndarray
+    error_rad: float
+    sign: np.ndarray
+
+    def result(self) -> CentralInit:
+        return CentralInit(self.center, self.poly, matrix_to_rodrigues(self.R), self.tvecs, self.error_rad, self.sign)
+
+
+_BATCH_ROWS = 16384      # candidates x corners per batch: larger batches leave the cache (slower per candidate)
+
+
+def _candidates(view, Xb, uv, centers, order, K, sign=None):
+    """Scaramuzza's linear estimate at each centre guess (C, 2): a _Candidate or None each.
+
+    The n-sized work runs for a batch of candidates at once; each candidate's numbers are those
+    of a search that took them one by one (the same operations on the same values)."""
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    step = max(1, _BATCH_ROWS // max(len(view), 1))
+    out = []
+    for i in range(0, centers.shape[0], step):
+        out += _batch_candidates(view, Xb, uv, centers[i:i + step], order, K, sign)
+    return out
+
+
+def _batch_candidates(view, Xb, uv, centers, order, K, sign):
+    C = centers.shape[0]
+    batch = _Batch(view, K, C)
+    x, y = uv[None, :, 0] - centers[:, 0, None], uv[None, :, 1] - centers[:, 1, None]
     rho = np.hypot(x, y)
-    rho_scale = float(np.max(rho)) or 1.0
-    M = _partial_extrinsics(view, Xb, x, y, K)
-    if sign is None:
-        sign = _choose_signs(view, Xb, x, y, rho, M, K, rho_scale)
-    r1, b1, r2, b2 = _poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale)
+    rho_scale = np.max(rho, axis=1)
+    rho_scale = np.where(rho_scale != 0, rho_scale, 1.0)
+    M = _partial_extrinsics(batch, view, Xb, x, y)
+    sign = _choose_signs(batch, view, Xb, x, y, rho, M, rho_scale) if sign is None else \
+        np.broadcast_to(np.asarray(sign, dtype=np.float64), (C, K))
     npoly = order
     # normal equations with the per-view t3 eliminated (Schur complement): no dense 2n x (N + K) matrix
-    S = _view_sums(view, np.hstack([r1, b1[:, None]]), K) + _view_sums(view, np.hstack([r2, b2[:, None]]), K)
+    S_all = _sums(batch, *_poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale))
+    scale = np.array([0] + list(range(2, order + 1)))
+    out = []
+    for c in range(C):
+        out.append(_solve_candidate(view, Xb, x[c], y[c], rho[c], M[c], sign[c], S_all[c], centers[c], npoly,
+                                    float(rho_scale[c]) ** scale))
+    return out
+
+
+def _solve_candidate(view, Xb, x, y, rho, M, sign, S, center, npoly, poly_scale):
+    """One candidate's polynomial and t3 from its per-view sums S (K, m + 1, m + 1), its rotations and
+    its RMS angular error; None when no consistent solution."""
     Saa, ga = S[:, :npoly, :npoly].sum(axis=0), S[:, :npoly, -1].sum(axis=0)
     Sat, Dt, gt = S[:, :npoly, npoly], S[:, npoly, npoly], S[:, npoly, -1]
     if np.any(Dt <= 0):
@@ -138,11 +219,12 @@ def linear_init(view, Xb, uv, center, order, K, sign=None) -> CentralInit | None
     except np.linalg.LinAlgError:
         return None
     sol = np.concatenate([av, (gt - Sat @ av) / Dt])
-    a = sol[:npoly] / rho_scale ** np.array([0] + list(range(2, order + 1)))
+    a = sol[:npoly] / poly_scale
     if not (a[0] < 0) or not np.all(np.isfinite(sol)):
         return None
     t3 = sol[npoly:]
     poly = np.concatenate([[a[0], 0.0], a[1:]])
+    K = M.shape[0]
     R = np.zeros((K, 3, 3))
     R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = M[:, 0], M[:, 1], M[:, 2], M[:, 3]
     R[:, 2, 0], R[:, 2, 1] = sign * M[:, 6], sign * M[:, 7]
@@ -156,7 +238,13 @@ def linear_init(view, Xb, uv, center, order, K, sign=None) -> CentralInit | None
     P = np.einsum("nij,nj->ni", R[view], Xb) + tv[view]
     cosang = np.einsum("ni,ni->n", ray, P) / (np.linalg.norm(ray, axis=1) * np.linalg.norm(P, axis=1))
     err = float(np.sqrt(np.mean(np.arccos(np.clip(cosang, -1, 1)) ** 2)))
-    return CentralInit(np.asarray(center, float), poly, matrix_to_rodrigues(R), tv, err, sign)
+    return _Candidate(np.array(center, dtype=np.float64), poly, R, tv, err, np.array(sign))
+
+
+def linear_init(view, Xb, uv, center, order, K, sign=None) -> CentralInit | None:
+    """Scaramuzza's linear estimate for one centre guess; None when no consistent solution."""
+    cand = _candidates(view, Xb, uv, np.asarray(center, float)[None], order, K, sign)[0]
+    return None if cand is None else cand.result()
 
 
 def _normaliser(p) -> np.ndarray:
@@ -192,16 +280,19 @@ def radial_center(view, Xb, uv, K, min_points=12) -> np.ndarray | None:
     return e[:2] / e[2]
 
 
-def _grid_search(view, Xb, uv, start, half, order, K, levels, grid) -> CentralInit | None:
-    best = linear_init(view, Xb, uv, start, order, K)
+def _grid_search(view, Xb, uv, start, half, order, K, levels, grid) -> _Candidate | None:
+    """Coarse-to-fine: each level's grid x grid centres around the best so far, all in one batch;
+    a candidate replaces the best only with a strictly smaller error, the first such in grid order
+    (what evaluating them one by one gives)."""
+    best = _candidates(view, Xb, uv, np.asarray(start, float)[None], order, K)[0]
     offs = np.linspace(-1, 1, grid)
     for _ in range(levels):
         base = best.center if best is not None else start
-        for ox in offs:
-            for oy in offs:
-                cand = linear_init(view, Xb, uv, base + half * (ox, oy), order, K)
-                if cand is not None and (best is None or cand.error_rad < best.error_rad):
-                    best = cand
+        # the grid's centre is the best so far (base + 0 exactly): it cannot beat itself
+        centers = [base + half * (ox, oy) for ox in offs for oy in offs if ox != 0 or oy != 0]
+        for cand in _candidates(view, Xb, uv, np.array(centers), order, K):
+            if cand is not None and (best is None or cand.error_rad < best.error_rad):
+                best = cand
         half = half * 2.0 / (grid - 1)
     return best
 
@@ -222,4 +313,4 @@ def search_center(view, Xb, uv, image_size, order, K, levels=4, grid=5, window=0
         cand = _grid_search(view, Xb, uv, rc, half / 5, order, K, 3, 3)
         if cand is not None and (best is None or cand.error_rad < best.error_rad):
             best = cand
-    return best
+    return None if best is None else best.result()

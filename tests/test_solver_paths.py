@@ -1,0 +1,123 @@
+"""The calibrator's fast paths (issue 19) against a slower, independent way to the same numbers.
+
+Random synthetic problems (seeded); every check compares a fast path with a reference that
+does not share its shortcut: per-candidate loops, per-view Python sums, dense least squares.
+"""
+import numpy as np
+import pytest
+
+import lens_models as lm
+from calib import init_central as ic
+from calib.problem import observations_from_table
+from calib.synthetic import synthetic_set
+
+
+@pytest.fixture(scope="module", params=[11, 12])
+def problem(request):
+    """A small random problem: pancam_like at a random scale, 8 views with noise."""
+    rng = np.random.default_rng(request.param)
+    lens = lm.resolve(f"pancam_like@{rng.uniform(0.2, 0.4):.3f}")
+    _, corners = synthetic_set(lens, 8, int(rng.integers(1 << 30)), noise_px=0.1)
+    obs = observations_from_table(corners)
+    return lens, obs, rng
+
+
+def test_candidate_batch_equals_one_at_a_time(problem):
+    """A batch of centre candidates gives each candidate's numbers bit for bit, as alone."""
+    lens, obs, rng = problem
+    c0 = (np.array(lens.image_size) - 1) / 2
+    centers = c0 + rng.normal(scale=0.05 * lens.image_size[0], size=(7, 2))
+    batch = ic._candidates(obs.view, obs.Xb, obs.uv, centers, 4, obs.n_views)
+    for c, got in zip(centers, batch):
+        alone = ic.linear_init(obs.view, obs.Xb, obs.uv, c, 4, obs.n_views)
+        assert (got is None) == (alone is None)
+        if got is not None:
+            r = got.result()
+            for a, b in zip((r.center, r.poly, r.rvecs, r.tvecs, r.error_rad, r.sign),
+                            (alone.center, alone.poly, alone.rvecs, alone.tvecs, alone.error_rad, alone.sign)):
+                assert np.array_equal(a, b)
+
+
+def test_batch_sums_equal_per_view_python_sums(problem):
+    """_Batch.gram / total against explicit sums over each candidate's and view's rows."""
+    _, obs, rng = problem
+    C, n, K = 3, obs.view.size, obs.n_views
+    A = rng.normal(size=(C, n, 4)) * np.exp(rng.normal(size=(C, n, 1)))
+    b = ic._Batch(obs.view, K, C)
+    G, T = b.gram(A), b.total(A[..., 0])
+    for c in range(C):
+        for k in range(K):
+            rows = A[c, obs.view == k]
+            np.testing.assert_allclose(G[c, k], rows.T @ rows, rtol=1e-13, atol=1e-13 * np.abs(rows).max() ** 2)
+            np.testing.assert_allclose(T[c, k], rows[:, 0].sum(), rtol=1e-13, atol=1e-13 * np.abs(rows).max())
+
+
+def test_linear_init_solves_the_stacked_least_squares(problem):
+    """The polynomial and t3 (Schur complement on the per-view t3) equal a dense lstsq of all rows."""
+    lens, obs, rng = problem
+    center = (np.array(lens.image_size) - 1) / 2 + rng.normal(scale=2.0, size=2)
+    init = ic.linear_init(obs.view, obs.Xb, obs.uv, center, 4, obs.n_views)
+    assert init is not None
+    x, y = obs.uv[:, 0] - center[0], obs.uv[:, 1] - center[1]
+    rho = np.hypot(x, y)
+    b = ic._Batch(obs.view, obs.n_views, 1)
+    M = ic._partial_extrinsics(b, obs.view, obs.Xb, x[None], y[None])
+    r1, b1, r2, b2 = ic._poly_rows(obs.view, obs.Xb, x[None], y[None], rho[None], M, init.sign[None], 4,
+                                   np.array([rho.max()]))
+    n, K, p = obs.view.size, obs.n_views, 4
+    dense = np.zeros((2 * n, p + K))
+    onehot = np.eye(K)[obs.view]
+    dense[:n, :p], dense[:n, p:] = r1[0, :, :p], r1[0, :, p:] * onehot
+    dense[n:, :p], dense[n:, p:] = r2[0, :, :p], r2[0, :, p:] * onehot
+    sol = np.linalg.lstsq(dense, np.concatenate([b1[0], b2[0]]), rcond=None)[0]
+    a = sol[:p] / rho.max() ** np.array([0, 2, 3, 4])
+    np.testing.assert_allclose(init.poly[[0, 2, 3, 4]], a, rtol=1e-7)
+    np.testing.assert_allclose(init.tvecs[:, 2], sol[p:], rtol=1e-7)
+
+
+def test_grid_search_picks_what_a_one_by_one_search_picks(problem):
+    """The batched coarse-to-fine search against the search written out candidate by candidate
+    (strictly smaller error replaces, grid order), on a deliberately wrong start."""
+    lens, obs, rng = problem
+    start = (np.array(lens.image_size) - 1) / 2 + rng.normal(scale=0.03 * lens.image_size[0], size=2)
+    half = 0.1 * np.array(lens.image_size, float)
+    got = ic._grid_search(obs.view, obs.Xb, obs.uv, start, half, 4, obs.n_views, 3, 5)
+
+    best = ic.linear_init(obs.view, obs.Xb, obs.uv, start, 4, obs.n_views)
+    offs = np.linspace(-1, 1, 5)
+    for _ in range(3):
+        base = best.center if best is not None else start
+        for ox in offs:
+            for oy in offs:
+                cand = ic.linear_init(obs.view, obs.Xb, obs.uv, base + half * (ox, oy), 4, obs.n_views)
+                if cand is not None and (best is None or cand.error_rad < best.error_rad):
+                    best = cand
+        half = half * 2.0 / 4
+    assert np.array_equal(got.center, best.center) and got.error_rad == best.error_rad
+    assert np.array_equal(got.result().rvecs, best.rvecs)
+
+
+def test_sign_choice_matches_per_view_least_squares(problem):
+    """r3's sign per view (both signs from one set of sums) against each sign's own dense
+    per-view fit of (a0, a2, t3): a0 < 0 and the smaller residual."""
+    lens, obs, rng = problem
+    center = (np.array(lens.image_size) - 1) / 2 + rng.normal(scale=2.0, size=2)
+    x, y = obs.uv[:, 0] - center[0], obs.uv[:, 1] - center[1]
+    rho = np.hypot(x, y)
+    b = ic._Batch(obs.view, obs.n_views, 1)
+    M = ic._partial_extrinsics(b, obs.view, obs.Xb, x[None], y[None])
+    scale = np.array([rho.max()])
+    got = ic._choose_signs(b, obs.view, obs.Xb, x[None], y[None], rho[None], M, scale)[0]
+    cost = np.full((2, obs.n_views), np.inf)
+    for j, s in enumerate((1.0, -1.0)):
+        r1, b1, r2, b2 = ic._poly_rows(obs.view, obs.Xb, x[None], y[None], rho[None], M,
+                                       np.full((1, obs.n_views), s), 2, scale)
+        for k in range(obs.n_views):
+            m = obs.view == k
+            A, rhs = np.vstack([r1[0, m], r2[0, m]]), np.concatenate([b1[0, m], b2[0, m]])
+            sol = np.linalg.lstsq(A, rhs, rcond=None)[0]
+            if sol[0] < 0:
+                cost[j, k] = np.sum((A @ sol - rhs) ** 2)
+    want = np.where(cost[1] < cost[0], -1.0, 1.0)
+    assert np.isfinite(cost.min(axis=0)).all()
+    assert np.array_equal(got, want)
