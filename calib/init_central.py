@@ -28,6 +28,8 @@ well; the candidate with the smaller linear error wins.
 """
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,6 +170,29 @@ class _Candidate:
 
 
 _BATCH_ROWS = 16384      # candidates x corners per batch: larger batches leave the cache (slower per candidate)
+_MEMO_SETS = 2           # corner sets whose per-centre extrinsics and signs are kept (_extrinsics_memo)
+_MEMO: OrderedDict = OrderedDict()
+
+
+def _extrinsics_memo(view, Xb, uv, K) -> dict:
+    """centre bytes -> (M, sign) of _partial_extrinsics and _choose_signs for these corners.
+
+    Neither depends on the polynomial's order, and a pipeline searches the centre of the same
+    corners more than once (AME: its central fit, then a central fit two orders higher, whose
+    search visits the same centres, bit for bit, nearly everywhere), so the second search reuses
+    them: the same numbers, not recomputed. Keyed by the corners' bytes; the latest sets only."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in (view, Xb, uv):
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype, a.shape)).encode())
+        h.update(a.tobytes())
+    h.update(str(int(K)).encode())
+    key = h.digest()
+    memo = _MEMO.pop(key, None)
+    _MEMO[key] = memo = {} if memo is None else memo
+    while len(_MEMO) > _MEMO_SETS:
+        _MEMO.popitem(last=False)
+    return memo
 
 
 def _candidates(view, Xb, uv, centers, order, K, sign=None):
@@ -176,23 +201,35 @@ def _candidates(view, Xb, uv, centers, order, K, sign=None):
     The n-sized work runs for a batch of candidates at once; each candidate's numbers are those
     of a search that took them one by one (the same operations on the same values)."""
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    memo = _extrinsics_memo(view, Xb, uv, K) if sign is None else None
     step = max(1, _BATCH_ROWS // max(len(view), 1))
     out = []
     for i in range(0, centers.shape[0], step):
-        out += _batch_candidates(view, Xb, uv, centers[i:i + step], order, K, sign)
+        out += _batch_candidates(view, Xb, uv, centers[i:i + step], order, K, sign, memo)
     return out
 
 
-def _batch_candidates(view, Xb, uv, centers, order, K, sign):
+def _batch_candidates(view, Xb, uv, centers, order, K, sign, memo):
     C = centers.shape[0]
     batch = _Batch(view, K, C)
     x, y = uv[None, :, 0] - centers[:, 0, None], uv[None, :, 1] - centers[:, 1, None]
     rho = np.hypot(x, y)
     rho_scale = np.max(rho, axis=1)
     rho_scale = np.where(rho_scale != 0, rho_scale, 1.0)
-    M = _partial_extrinsics(batch, view, Xb, x, y)
-    sign = _choose_signs(batch, view, Xb, x, y, rho, M, rho_scale) if sign is None else \
-        np.broadcast_to(np.asarray(sign, dtype=np.float64), (C, K))
+    if memo is None:
+        M = _partial_extrinsics(batch, view, Xb, x, y)
+        sign = np.broadcast_to(np.asarray(sign, dtype=np.float64), (C, K))
+    else:
+        keys = [c.tobytes() for c in centers]
+        todo = [i for i, k in enumerate(keys) if k not in memo]
+        if todo:
+            sub = _Batch(view, K, len(todo)) if len(todo) < C else batch
+            Mt = _partial_extrinsics(sub, view, Xb, x[todo], y[todo])
+            st = _choose_signs(sub, view, Xb, x[todo], y[todo], rho[todo], Mt, rho_scale[todo])
+            for j, i in enumerate(todo):
+                memo[keys[i]] = (Mt[j], st[j])
+        M = np.stack([memo[k][0] for k in keys])
+        sign = np.stack([memo[k][1] for k in keys])
     npoly = order
     # normal equations with the per-view t3 eliminated (Schur complement): no dense 2n x (N + K) matrix
     S_all = _sums(batch, *_poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale))

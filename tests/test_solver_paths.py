@@ -121,3 +121,21 @@ def test_sign_choice_matches_per_view_least_squares(problem):
     want = np.where(cost[1] < cost[0], -1.0, 1.0)
     assert np.isfinite(cost.min(axis=0)).all()
     assert np.array_equal(got, want)
+
+
+def test_extrinsics_memo_changes_no_number(problem):
+    """A search of order 6 after one of order 4 on the same corners (the AME pipeline's two central
+    starts) reuses the order-free part of each candidate: the same result as a cold search."""
+    lens, obs, _ = problem
+    args = (obs.view, obs.Xb, obs.uv, lens.image_size)
+    ic._MEMO.clear()
+    cold = ic.search_center(*args, 6, obs.n_views)
+    ic._MEMO.clear()
+    ic.search_center(*args, 4, obs.n_views)
+    memo = ic._extrinsics_memo(obs.view, obs.Xb, obs.uv, obs.n_views)
+    n_known = len(memo)
+    warm = ic.search_center(*args, 6, obs.n_views)
+    assert n_known > 50
+    for a, b in zip((cold.center, cold.poly, cold.rvecs, cold.tvecs, cold.error_rad, cold.sign),
+                    (warm.center, warm.poly, warm.rvecs, warm.tvecs, warm.error_rad, warm.sign)):
+        assert np.array_equal(a, b)
