@@ -10,6 +10,7 @@ import lens_models as lm
 from calib import init_central as ic
 from calib.problem import observations_from_table
 from calib.synthetic import synthetic_set
+from lens_models.examples import raytable_from
 
 
 @pytest.fixture(scope="module", params=[11, 12])
@@ -139,3 +140,41 @@ def test_extrinsics_memo_changes_no_number(problem):
     for a, b in zip((cold.center, cold.poly, cold.rvecs, cold.tvecs, cold.error_rad, cold.sign),
                     (warm.center, warm.poly, warm.rvecs, warm.tvecs, warm.error_rad, warm.sign)):
         assert np.array_equal(a, b)
+
+
+def _plain_bisection(model, a, b, zmax):
+    for _ in range(60):
+        m = 0.5 * (a + b)
+        _, _, mr, mz = model.meridian(np.array(m))
+        if np.arctan2(mr, mz) >= zmax:
+            b = m
+        else:
+            a = m
+    return a
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_zenith_bisection_in_rounds_equals_one_halving_at_a_time(seed):
+    """rho_max of random ocam / AME / axial / raytable lenses: the batched bisection returns exactly the
+    plain bisection's last lower bound (a working model is built at every solver evaluation)."""
+    rng = np.random.default_rng(seed)
+    base = lm.resolve(f"pancam_like@{rng.uniform(0.2, 1.0):.3f}")
+    w = base.image_size[0]
+    lenses = [lm.OcamModel(base.image_size, base.center, base.affine, base.poly * rng.uniform(0.9, 1.1, base.poly.size),
+                           179.0, check=False),
+              base.with_params(base.params * rng.uniform(0.95, 1.05, base.params.size), check=False,
+                               max_zenith_deg=float(rng.uniform(100, 130))),
+              lm.AxialModel(base.image_size, base.center, base.affine, base.poly, [rng.uniform(-1e-6, 1e-6) * 512 / w],
+                            float(rng.uniform(100, 125)), check=False)]
+    lenses.append(raytable_from(lenses[1], wobble_deg=float(rng.uniform(0, 0.5))))     # a truth lens (sin, cos)
+    checked = 0
+    for m in lenses:
+        zmax = np.radians(m.max_zenith_deg)
+        rho = np.linspace(0.0, 2.0 * np.hypot(*m.image_size), 4097)
+        zen = m.zenith(rho)
+        k = int(np.argmax(zen >= m.max_zenith_deg))
+        if k == 0 or m.problem is not None:
+            continue
+        assert m._bisect_zenith(rho[k - 1], rho[k], zmax) == _plain_bisection(m, rho[k - 1], rho[k], zmax) == m.rho_max
+        checked += 1
+    assert checked >= 3
