@@ -68,6 +68,8 @@ MAX_MOVE_CELL = 0.25
 SIGMA_RANGE = (0.05, 6.0)  # px: plausible edge-profile widths
 P = 12                    # cx, cy, phi1, kappa1, phi2, kappa2, sigma, m, gx, gy, a, delta
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
+SATURATE = 10.0           # edge widths: farther from an edge its profile and density are taken as saturated (_cdf)
+_CDF_LOW = float(ndtr(-SATURATE))
 MAX_BLOOM = 0.45          # |delta| as a fraction of the cell height: beyond, it is not a corner
 MIN_CONTRAST_RMS = 3.0    # the squares' contrast must exceed this many residual rms: else no corner was fitted
 
@@ -127,6 +129,15 @@ def _cell_height(e_i, e_j):
     return det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
 
 
+def _cdf(x):
+    """ndtr(x) (the normal CDF) with x clipped to [-SATURATE, SATURATE]: the pixels farther than that
+    many edge widths from the edge take its saturated value without evaluating ndtr (its costliest
+    term), and no product of the model's terms underflows to subnormal numbers (each costs a
+    microcode assist): ndtr(SATURATE) is 1.0 and ndtr(-SATURATE) 7.6e-24, below any pixel value's
+    rounding, as the edge's Gaussian density there is below any Jacobian entry's (_jacobian)."""
+    return ndtr(np.clip(x, -SATURATE, SATURATE))
+
+
 def _values(p, ox, oy, x0):
     """Model values (n, M) at pixel offsets (ox, oy) (n, M) from x0 (n, 2), and the per-pixel terms
     the Jacobian reuses (_jacobian): the two edges' terms, B, contrast and edge width.
@@ -134,6 +145,13 @@ def _values(p, ox, oy, x0):
     B = Phi(p1) Phi(q2) + Phi(q1) Phi(p2), p_k = (d_k - delta) / sigma, q_k = (-d_k - delta) / sigma:
     the indicator of one pair of opposite quadrants, each shrunk by delta along both edge normals
     (delta = 0: B = (1 - E1 E2) / 2 with E_k = erf(d_k / (sqrt 2 sigma))); I = m + g.o + a B."""
+    terms = _edges(p, ox, oy, x0)
+    return _linear(p, terms), terms
+
+
+def _edges(p, ox, oy, x0):
+    """The terms of _values that depend on the geometry only (corner, lines, edge width, bloom),
+    with the contrast of p."""
     cx, cy = p[:, 0:1] - x0[:, 0:1], p[:, 1:2] - x0[:, 1:2]
     rx, ry = ox - cx, oy - cy
     sig, dl = p[:, 6:7], p[:, 11:12]
@@ -145,21 +163,16 @@ def _values(p, ox, oy, x0):
         rr = a_ ** 2 + b_ ** 2
         d = a_ + 0.5 * kap * rr                  # = 0 on the circle through c with normal n, curvature kap
         pp, qq = (d - dl) / sig, (-d - dl) / sig
-        parts.append((cs, sn, b_, rr, kap, pp, qq, ndtr(pp), ndtr(qq)))
+        parts.append((cs, sn, b_, rr, kap, pp, qq, _cdf(pp), _cdf(qq)))
     (*_u1, P1, Q1), (*_u2, P2, Q2) = parts
     B = P1 * Q2 + Q1 * P2
-    amp = p[:, 10:11]
-    f = p[:, 7:8] + p[:, 8:9] * ox + p[:, 9:10] * oy + amp * B
-    return f, (rx, ry, parts, B, amp, sig, ox, oy)
+    return rx, ry, parts, B, p[:, 10:11], sig, ox, oy
 
 
-def _take(terms, rows):
-    """The terms of _values at the corners `rows` (a per-corner (n, 1) or per-pixel (n, M) array each)."""
-    if rows is None:
-        return terms
-    rx, ry, parts, B, amp, sig, ox, oy = terms
-    return (rx[rows], ry[rows], [tuple(a[rows] for a in part) for part in parts], B[rows], amp[rows], sig[rows],
-            ox[rows], oy[rows])
+def _linear(p, terms):
+    """Model values (n, M) from the geometric terms of _edges and the linear parameters (m, g, a) of p."""
+    B, ox, oy = terms[3], terms[6], terms[7]
+    return p[:, 7:8] + p[:, 8:9] * ox + p[:, 9:10] * oy + p[:, 10:11] * B
 
 
 def _jacobian(terms, w=None):
@@ -169,28 +182,56 @@ def _jacobian(terms, w=None):
     rx, ry, parts, B, amp, sig, ox, oy = terms
     (cs1, sn1, b1, rr1, k1, p1, q1, P1, Q1), (cs2, sn2, b2, rr2, k2, p2, q2, P2, Q2) = parts
     # Gaussian densities, with amp / sigma and the weight folded in once: every geometric row has them
+    # (written in place, into the rows of J where they end: the arithmetic of the plain expressions)
     scale = (amp / sig) * _INV_SQRT2PI
     if w is not None:
         scale = scale * w
-    g1p, g1q, g2p, g2q = (np.exp(-0.5 * x ** 2) * scale for x in (p1, q1, p2, q2))
+    dens = []
+    for x in (p1, q1, p2, q2):
+        g = x * x
+        np.minimum(g, SATURATE ** 2, out=g)
+        g *= -0.5
+        np.exp(g, out=g)
+        g *= scale
+        dens.append(g)
+    g1p, g1q, g2p, g2q = dens
     n, m = B.shape
     J = np.empty((n, P, m))
-    w1 = g1p * Q2 - g1q * P2                     # dI/dd_1 (x weight)
-    w2 = -P1 * g2q + Q1 * g2p                    # dI/dd_2
-    J[:, 0] = -(w1 * (cs1 + k1 * rx) + w2 * (cs2 + k2 * rx))   # dd/dc = -(n + kappa r)
-    J[:, 1] = -(w1 * (sn1 + k1 * ry) + w2 * (sn2 + k2 * ry))
-    J[:, 2] = w1 * b1                            # dd/dphi = t . r (|r| does not turn)
-    J[:, 3] = w1 * (0.5 * rr1)
-    J[:, 4] = w2 * b2
-    J[:, 5] = w2 * (0.5 * rr2)
-    J[:, 6] = -(g1p * p1 * Q2 + P1 * g2q * q2 + g1q * q1 * P2 + Q1 * g2p * p2)
-    J[:, 11] = -(g1p * Q2 + P1 * g2q + g1q * P2 + Q1 * g2p)
+    t1, t2, t3, t4 = g1p * Q2, P1 * g2q, g1q * P2, Q1 * g2p
+    w1 = t1 - t3                                 # dI/dd_1 (x weight)
+    w2 = t4 - t2                                 # dI/dd_2
+    for row, r, c1, c2 in ((0, rx, cs1, cs2), (1, ry, sn1, sn2)):   # dd/dc = -(n + kappa r)
+        u, v = k1 * r, k2 * r
+        u += c1
+        u *= w1
+        v += c2
+        v *= w2
+        np.add(u, v, out=J[:, row])
+        np.negative(J[:, row], out=J[:, row])
+    np.multiply(w1, b1, out=J[:, 2])             # dd/dphi = t . r (|r| does not turn)
+    np.multiply(w1, 0.5 * rr1, out=J[:, 3])
+    np.multiply(w2, b2, out=J[:, 4])
+    np.multiply(w2, 0.5 * rr2, out=J[:, 5])
+    u = g1p * p1
+    u *= Q2
+    u += t2 * q2
+    v = g1q * q1
+    v *= P2
+    u += v
+    u += t4 * p2
+    np.negative(u, out=J[:, 6])                  # -(g1p p1 Q2 + P1 g2q q2 + g1q q1 P2 + Q1 g2p p2)
+    t1 += t2
+    t1 += t3
+    t1 += t4
+    np.negative(t1, out=J[:, 11])                # -(g1p Q2 + P1 g2q + g1q P2 + Q1 g2p)
     if w is None:
         J[:, 7] = 1.0
         J[:, 8], J[:, 9], J[:, 10] = ox, oy, B
     else:
         J[:, 7] = w
-        J[:, 8], J[:, 9], J[:, 10] = ox * w, oy * w, B * w
+        np.multiply(ox, w, out=J[:, 8])
+        np.multiply(oy, w, out=J[:, 9])
+        np.multiply(B, w, out=J[:, 10])
     return J
 
 
@@ -241,7 +282,7 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     of the lines along them, valid an optional (H, W) bool mask of the pixels that are image (inside
     the lens's image circle): the others are left out of every fit. Returns (uv, sigma_px, ok, info) with info a dict of per-corner
     arrays (edge width, contrast, pixel count, iterations, residual rms)."""
-    img = np.asarray(img, np.float64)
+    img = np.asarray(img)                  # _patches converts the window's pixels to float64
     uv = np.asarray(uv, np.float64)
     valid = None if valid is None else np.asarray(valid, bool)
     n = len(uv)
@@ -302,6 +343,21 @@ def _edge_rows(e_i, e_j, radius, ws):
     return out
 
 
+def _solve(Hd, g):
+    """(n, P) solutions of the damped normal equations Hd (n, P, P) x = g (n, P): batched LU; where a
+    matrix is singular, that corner's system alone by least squares."""
+    try:
+        return np.linalg.solve(Hd, g[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.empty_like(g)
+        for k, (h, v) in enumerate(zip(Hd, g)):
+            try:
+                out[k] = np.linalg.solve(h, v)
+            except np.linalg.LinAlgError:
+                out[k] = np.linalg.lstsq(h, v, rcond=None)[0]
+        return out
+
+
 def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     """Batched Levenberg-Marquardt of the corners of one chunk. The weighted Jacobian (n, P, M) and
     its normal equations are computed once per accepted step: a rejected trial costs only the
@@ -318,18 +374,22 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     p[:, 0:2] = c0
     p[:, 2], p[:, 3], p[:, 4], p[:, 5] = phi_i, k_i, phi_j, k_j
     p[:, 6] = 0.7
-    # linear parameters (m, g, a) by least squares for the starting geometry (rows 1, ox, oy, B)
-    _, J = _model(p, ox, oy, x0, True, w)
-    L = J[:, 7:11]
+    # linear parameters (m, g, a) by least squares for the starting geometry (rows 1, ox, oy, B: the
+    # weighted Jacobian's rows of m, g, a), then the model and its Jacobian there (the same edges)
+    terms = _edges(p, ox, oy, x0)
+    L = np.stack([w, ox * w, oy * w, terms[3] * w], 1)
     p[:, 7:11] = np.linalg.solve(_gram(L, L) + 1e-9 * np.eye(4), L @ vals[..., None])[..., 0]
     lam = np.full(n, 1e-3)
-    f, J = _model(p, ox, oy, x0, True, w)
+    terms = terms[:4] + (p[:, 10:11],) + terms[5:]
+    f, J = _linear(p, terms), _jacobian(terms, w)
     r = (vals - f) * w
     cost = (r ** 2).sum(1)
     H, gr = _gram(J, J), (J @ r[..., None])[..., 0]
     done = npix < P + 4
     it = np.zeros(n)
     eye = np.eye(P)
+    final = np.zeros(n, bool)                    # J[k] holds the Jacobian at corner k's final parameters
+    final[done] = True
     for _ in range(MAX_ITER):
         ai = np.nonzero(~done)[0]
         if not len(ai):
@@ -339,10 +399,7 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
         Ha, ga = sub(H), sub(gr)
         dg = np.diagonal(Ha, axis1=1, axis2=2)
         Hd = Ha + (lam[ai][:, None] * np.maximum(dg, 1e-12))[:, :, None] * eye
-        try:
-            step = np.linalg.solve(Hd, ga[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            step = np.stack([np.linalg.lstsq(h, g, rcond=None)[0] for h, g in zip(Hd, ga)])
+        step = _solve(Hd, ga)
         pn = p[ai] + step
         pn[:, 6] = np.abs(pn[:, 6])
         oxa, oya, x0a, wa, va = sub(ox), sub(oy), sub(x0), sub(w), sub(vals)
@@ -351,19 +408,25 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
         cn = (rn ** 2).sum(1)
         better = cn < cost[ai]
         acc = ai[better]
-        if len(acc):
-            b = None if better.all() else np.nonzero(better)[0]
-            Jn = _jacobian(_take(terms, b), wa if b is None else wa[b])
-            b = slice(None) if b is None else b
-            p[acc], r[acc] = pn[b], rn[b]
-            J[acc], H[acc], gr[acc] = Jn, _gram(Jn, Jn), (Jn @ rn[b][..., None])[..., 0]
         small = np.abs(step[:, :2]).max(1) < 1e-5
         rel = (cost[ai] - cn) <= 1e-10 * np.maximum(cost[ai], 1e-30)
+        if len(acc):
+            # the Jacobian of every trial (a rejected one is rare: cheaper than gathering the accepted terms)
+            Jn = _jacobian(terms, wa)
+            Hn, gn = _gram(Jn, Jn), (Jn @ rn[..., None])[..., 0]
+            p[acc], r[acc], H[acc], gr[acc] = pn[better], rn[better], Hn[better], gn[better]
+            last = better & (small | rel)        # converged at this step: its Jacobian is the final one
+            J[ai[last]] = Jn[last]
+            final[ai[last]] = True
+            final[ai[better & ~last]] = False
         cost[acc] = cn[better]
         lam[acc] /= 3.0
         lam[ai[~better]] *= 4.0
         it[ai] += 1
         done[ai[(better & (small | rel)) | (lam[ai] > 1e8)]] = True
+    redo = np.nonzero(~final)[0]                 # stopped by the step limit or damping: the Jacobian again
+    if len(redo):
+        J[redo] = _jacobian(_edges(p[redo], ox[redo], oy[redo], x0[redo]), w[redo])
     # covariance of the corner: the sandwich H^-1 (sum r^2 J^T J) H^-1 with each pixel's own squared
     # residual, since the noise sits on the edge pixels (inside a square a render is exact) and a
     # single residual variance over the window would understate it where the information comes from;
