@@ -314,3 +314,141 @@ def test_grid_growth_refuses_a_block_labelled_one_column_off():
     X junctions next to it have the other colour order, so nothing is added."""
     _, (_, _, _, added) = _grow_case(1)
     assert not added.any()
+
+
+# --- the last fit along the board's lines, marker pixels left out (harness.detect.charuco_refine) ---
+
+def _warped_charuco(rng):
+    """A random ChArUco board drawn like a 16-spp render (box pixels, a jittered 4 x 4 sampler: the
+    noise sits on the edges) through a random affine map (rotation, shear, aspect; squares of 16-34
+    px, so the clean cell is 2-7 px) and a radial warp (up to 15% at the image's size: the lines
+    curve). Returns (board, image, true corners (n, 2), board coordinates in mm of every sub-sample
+    (2, H, W, 16))."""
+    board = CharucoBoard((int(rng.integers(6, 10)), int(rng.integers(5, 8))), 100.0, dictionary="DICT_4X4_50",
+                         marker_ratio=float(rng.choice([0.6, 0.7, 0.75])))
+    th, sh, asp = rng.uniform(0, np.pi), rng.uniform(-0.2, 0.2), rng.uniform(0.8, 1.2)
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    A = R @ np.array([[1, sh], [0, asp]]) * rng.uniform(16, 34) / board.square_mm
+    x0, x1, y0, y1 = board.extent
+    box = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]]) @ A.T
+    t = -box.min(0) + 8
+    w, h = (box.max(0) - box.min(0) + 16).astype(int)
+    c0 = np.array([w, h]) / 2 + rng.uniform(-20, 20, 2)
+    beta = rng.uniform(-1, 1) * 0.15 / max(w, h) ** 2
+    ss = 4
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    ou, ov = (a.ravel() for a in np.meshgrid(o, o))
+    U = u[..., None] + ou + rng.uniform(-0.5, 0.5, (h, w, ss * ss)) / ss
+    V = v[..., None] + ov + rng.uniform(-0.5, 0.5, (h, w, ss * ss)) / ss
+    r2 = (U - c0[0]) ** 2 + (V - c0[1]) ** 2
+    xy = np.linalg.solve(A, np.stack([(c0[0] + (U - c0[0]) * (1 + beta * r2)).ravel() - t[0],
+                                      (c0[1] + (V - c0[1]) * (1 + beta * r2)).ravel() - t[1]]))
+    img = np.nan_to_num(board.radiance_at(xy[0], xy[1]), nan=0.5).reshape(h, w, ss * ss).mean(-1)
+    q = board.corners_board()[:, :2] @ A.T + t - c0                  # the truth: the radial warp inverted
+    rho = np.linalg.norm(q, axis=1)
+    r = rho.copy()
+    for _ in range(30):
+        r -= (r * (1 + beta * r ** 2) - rho) / (1 + 3 * beta * r ** 2)
+    return board, img, c0 + q * (r / np.maximum(rho, 1e-12))[:, None], xy.reshape(2, h, w, ss * ss)
+
+
+@pytest.fixture(scope="module")
+def warped_fits():
+    """On 5 random boards (seeds nothing was developed on), every corner fitted as charuco.py fits it
+    first (the edge model in the clean cell, started 0.3 px off the truth in a random direction) and
+    then along its lines (charuco_refine.refit_cross), with the board axes and curvatures from the
+    true grid: per board (board, image, truth, sub-sample board coordinates, axes, clean fit, cross fit)."""
+    from harness.detect.charuco_refine import refit_cross
+    from harness.detect.refine import corner_axes
+    from harness.detect.subpix import refine_edge_model
+
+    out = []
+    for seed in (41, 42, 43, 44, 45):
+        rng = np.random.default_rng(seed)
+        board, img, truth, xy = _warped_charuco(rng)
+        axes = corner_axes(truth.reshape(board.inner[1], board.inner[0], 2))
+        e_i, e_j, k_i, k_j = axes
+        a = rng.uniform(0, 2 * np.pi, len(truth))
+        start = truth + 0.3 * np.stack([np.cos(a), np.sin(a)], -1)
+        m = board.margin
+        f1, s1, ok1, info = refine_edge_model(img, start, m * e_i, m * e_j, k_i, k_j)
+        f2, s2, ok2 = refit_cross(img, np.where(ok1[:, None], f1, np.nan), e_i, e_j, k_i, k_j, m, info["edge_sigma"],
+                                  None, 1.0)
+        out.append((board, img, truth, xy, axes, (f1, s1, ok1, info), (f2, s2, ok2)))
+    return out
+
+
+def test_fit_along_the_lines_is_three_times_as_accurate_as_the_clean_cell(warped_fits):
+    """Against the truth: the fit along the lines (4 arms of half a square, the markers' pixels left
+    out) has 4-5x the edge pixels of the clean cell, so its noise alone should be about half; it is
+    also no longer a 12-parameter fit to a few high-leverage pixels. Its RMS error per coordinate is
+    at most 0.6x the clean-cell fit's on the same corners (measured on 5 other seeds: 0.25-0.35x,
+    0.017-0.029 px against 0.047-0.091 px), no corner is off by more than 0.15 px, and at least 97%
+    of the clean-cell fits are refitted (the rest keep their first fit in charuco.py)."""
+    e1, e2, n1, n2 = [], [], 0, 0
+    for board, img, truth, xy, axes, (f1, s1, ok1, info), (f2, s2, ok2) in warped_fits:
+        both = ok1 & ok2
+        e1.append(f1[both] - truth[both])
+        e2.append(f2[both] - truth[both])
+        n1 += ok1.sum()
+        n2 += both.sum()
+    e1, e2 = np.concatenate(e1), np.concatenate(e2)
+    rms1, rms2 = np.sqrt(np.mean(e1 ** 2)), np.sqrt(np.mean(e2 ** 2))
+    assert n1 >= 120 and n2 >= 0.97 * n1, (n1, n2)
+    assert rms2 <= 0.6 * rms1, (rms1, rms2)
+    assert np.abs(e2).max() < 0.15, np.abs(e2).max()
+
+
+def test_sigma_of_the_fit_along_the_lines_is_its_error(warped_fits):
+    """A Monte-Carlo check of sigma_px: over the refitted corners (about 300, 600 coordinates) the RMS
+    error per coordinate is within 0.8-1.25x the RMS of sigma_px, and so is RMS(err / sigma_px)
+    (about 4 standard errors of the ratio; measured on 5 other seeds: 1.05-1.09). The clean-cell fit's
+    sigma_px on the same corners fails one or the other (its noise sits on few pixels of high leverage,
+    where each squared residual understates it; measured 0.36-1.71 on those seeds)."""
+    def ratios(fits):
+        e = np.concatenate([f[0][f[2]] - t[f[2]] for f, t in fits])
+        s = np.concatenate([f[1][f[2]] for f, t in fits])
+        return np.sqrt(np.mean(e ** 2)) / np.sqrt(np.mean(s ** 2)), np.sqrt(np.mean((e / s[:, None]) ** 2))
+    new = ratios([((f2, s2, ok2), truth) for _, _, truth, _, _, _, (f2, s2, ok2) in warped_fits])
+    both = [(ok1 & ok2) for *_, (f1, s1, ok1, _), (f2, s2, ok2) in warped_fits]
+    old = ratios([((f1, s1, b), truth) for (_, _, truth, _, _, (f1, s1, _, _), _), b in zip(warped_fits, both)])
+    assert all(0.8 <= r <= 1.25 for r in new), new
+    assert not all(0.8 <= r <= 1.25 for r in old), old
+
+
+def test_marker_pixels_stay_out_of_the_fit(warped_fits):
+    """charuco_refine.marker_side_mask against the board's geometry: within half a square of every
+    corner (along its true axes), no pixel the mask keeps has any of its 16 sub-samples inside a
+    marker (their board coordinates from the drawing), and the mask keeps the strips beside the two
+    lines: every pixel whose centre lies farther from the markers' borders (along the true axes) than
+    the edge's reach the mask keeps (EDGE_MARGIN edge widths + SLACK_PX) and 0.5 px more (the mask
+    places the corner's neighbourhood with the local affine map, the drawing with the warp)."""
+    from harness.detect.charuco_refine import HALF_SQUARE, SLACK_PX, marker_side_mask
+    from harness.detect.subpix import EDGE_MARGIN
+
+    for board, img, truth, xy, (e_i, e_j, _, _), (f1, s1, ok1, info), _ in warped_fits:
+        cut = marker_side_mask(img.shape, truth, e_i, e_j, board.margin, info["edge_sigma"])
+        fx, fy = xy[0] / board.square_mm + 1.0, xy[1] / board.square_mm + 1.0
+        p, q = np.floor(fx).astype(int), np.floor(fy).astype(int)
+        inside = (p >= 0) & (p < board.squares[0]) & (q >= 0) & (q < board.squares[1])
+        white = inside & (board.marker_ids()[np.clip(q, 0, board.squares[1] - 1), np.clip(p, 0, board.squares[0] - 1)] >= 0)
+        a, b = fx - p, fy - q
+        lo, hi = board.margin, 1 - board.margin
+        in_marker = (white & (a >= lo) & (a < hi) & (b >= lo) & (b < hi)).any(-1)      # (H, W): a sub-sample on a marker
+        # pixels near a corner: within HALF_SQUARE of it in board coordinates (mean of the sub-samples)
+        cx, cy = fx.mean(-1) - 1.0, fy.mean(-1) - 1.0             # in squares, corner (i, j) at (i, j)
+        nx = board.inner[0]
+        det = np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0])
+        px_s, px_t = det / np.linalg.norm(e_j, axis=1), det / np.linalg.norm(e_i, axis=1)   # px per square, each normal
+        reach = EDGE_MARGIN * info["edge_sigma"] + SLACK_PX + 0.5
+        kept = 0
+        for k in range(board.n_corners):
+            j, i = divmod(k, nx)
+            ds, dt = np.abs(cx - i), np.abs(cy - j)
+            near = np.maximum(ds, dt) <= HALF_SQUARE - 0.05
+            assert not (near & ~cut & in_marker).any(), (k, int((near & ~cut & in_marker).sum()))
+            clear = near & (((board.margin - ds) * px_s[k] > reach[k]) | ((board.margin - dt) * px_t[k] > reach[k]))
+            assert not (clear & cut).any(), (k, int((clear & cut).sum()), int(clear.sum()))
+            kept += clear.sum()
+        assert kept > 0

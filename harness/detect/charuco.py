@@ -38,8 +38,13 @@ contrast or edge width unlike the image's other corners (charuco_starts.unlike_o
 another corner's X junction (_coincident), or fits with an outlying sigma_px (refine.uncertain), is
 dropped. The corners that no confirmed marker touches are then grown into from the accepted ones
 along the board's lines (charuco_grow: one X junction near the lines' prediction, with the colour
-order of its id). The note counts every dropped corner by its reason, the corners without a
-confirmed marker beside them, and the grown ones.
+order of its id). Last, every corner is fitted again in the cross along its two board lines, half a
+square each way, with the markers' pixels left out (charuco_refine.refit_cross): the clean cell gives
+the edge model too few edge pixels (on the random ChArUco sweep, seeds 0-5: RMS error 0.051 px per
+coordinate, 1.3x the RMS of its sigma_px, 2.2x where the cell is 3-4 px), the cross 4-5x as many
+(0.017 px, 1.03x); a corner whose refit fails or moves by more than COINCIDENT_PX keeps its first
+fit. The note counts every dropped corner by its reason, the corners without a confirmed marker
+beside them, the grown ones and those that kept their first fit.
 """
 from __future__ import annotations
 
@@ -50,6 +55,7 @@ from scenes.board import CharucoBoard
 
 from .images import to_uint8
 from .charuco_grow import grow
+from .charuco_refine import refit_cross
 from .charuco_starts import saddle_near, search_x_junction, unlike_others
 from .marker_cells import decode_candidates
 from .refine import SIGMA_OUTLIER, corner_axes, uncertain
@@ -257,7 +263,7 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
     if not have.any():
         notes += [f"{v} corners dropped: {k}" for k, v in dropped.items() if v]
         return empty_result(board, "no ChArUco corner with a certain id: " + "; ".join(notes), "charuco")
-    out, sigma, fitted, strayed, look = _refine(img, board, mk, uv, valid)
+    out, sigma, fitted, strayed, look, axes = _refine(img, board, mk, uv, valid)
     unlike = fitted & unlike_others(look)
     fitted &= ~unlike
     dropped["contrast or edge width unlike the image's other corners (no X junction of the board)"] = int(unlike.sum())
@@ -282,6 +288,10 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
         if twin.any():
             dropped["fitted onto the X junction of another corner"] = dropped.get(
                 "fitted onto the X junction of another corner", 0) + int(twin.sum())
+    out, sigma, crossed = _refit_along_lines(img, board, out, sigma, look, axes, valid)
+    if crossed < np.isfinite(out[:, 0]).sum():
+        notes.append(f"{int(np.isfinite(out[:, 0]).sum() - crossed)} corners kept their clean-cell fit: the fit along "
+                     "their lines failed")
     wild = uncertain(sigma)
     ok_s = np.isfinite(sigma)
     if ok_s.sum() >= 4:     # the mirror of refine.uncertain: a fit far below the image's noise matched its few
@@ -353,7 +363,8 @@ def _check_corners(board: CharucoBoard, mk: _Markers, uv: np.ndarray):
 def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     """Edge-model fit of every corner uv (NaN: none) with the axes of the clean cell (module
     docstring): (uv, sigma, fitted, strayed: fitted but too far from the markers' prediction, look: (n, 2)
-    each fit's contrast and edge width)."""
+    each fit's contrast and edge width, (e_i, e_j): (n, 2) one square along each board axis from the
+    markers, NaN where none)."""
     n = board.n_corners
     pred, idx, obj = _corner_predictions(board, mk)
     s = board.square_mm
@@ -414,4 +425,20 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
         out[miss[good]], sigma[miss[good]], fitted[miss[good]] = fit[good], sig[good], True
         look[miss[good]] = lk[good]
     strayed &= ~fitted
-    return out, sigma, fitted, strayed, look
+    e[cnt == 0] = np.nan
+    return out, sigma, fitted, strayed, look, (e[:, 0], e[:, 1])
+
+
+def _refit_along_lines(img, board: CharucoBoard, uv, sigma, look, marker_axes, valid):
+    """The last fit of every corner in the cross along its board lines, marker pixels left out
+    (charuco_refine): the board axes from its markers, else (grown corners) from its fitted neighbours,
+    the lines' curvature from those. (uv, sigma, how many corners the refit gave); a corner whose refit
+    fails keeps its clean-cell fit."""
+    g_i, g_j, k_i, k_j = corner_axes(uv.reshape(board.inner[1], board.inner[0], 2))
+    m_i, m_j = marker_axes
+    use_m = np.isfinite(m_i).all(1) & np.isfinite(m_j).all(1)
+    e_i, e_j = np.where(use_m[:, None], m_i, g_i), np.where(use_m[:, None], m_j, g_j)
+    fit, sig, ok = refit_cross(img, uv, e_i, e_j, k_i, k_j, board.margin, look[:, 1], valid, COINCIDENT_PX)
+    out, s = uv.copy(), sigma.copy()
+    out[ok], s[ok] = fit[ok], sig[ok]
+    return out, s, int(ok.sum())

@@ -1,0 +1,84 @@
+"""The final edge-model fit of ChArUco corners along the board's lines, marker pixels left out (issue 16).
+
+The first fits of charuco.py use the clean cell around a corner: the white margin between the
+markers and the squares' sides, (1 - marker_ratio) / 2 of a square each way. That cell is 2-10 px
+on the random ChArUco sweep, so the edge model sees 20-150 pixels, a few px of each edge, and fits
+its 12 parameters to few edge pixels of high leverage: RMS error per coordinate 0.051 px against
+truth, twice the chessboard's, and 0.087 px where the cell is 2-4 px, while the sandwich, which
+takes each pixel's squared residual for its noise, understates that error there by up to 2.2x (a
+residual of a pixel with leverage h has only 1 - h of its noise's variance; on these windows the
+squared residuals sit on pixels of leverage 0.3-0.5; measured on the sweep's 1100 corners of seeds
+0-5, tests/test_charuco.py draws such junctions).
+
+The corner's edges do not end at the clean cell, though: each of its two board lines runs on,
+between a black square and the white margin of the next white square, clean to the next corner
+along it, and only the markers' pixels lie off it. So the last fit takes every pixel within
+HALF_SQUARE of the corner along both board axes (half the way to the next corner; the neighbour
+corner's own cross ends where this one's begins) and leaves out those beside a marker: the pixels
+whose board coordinates put them within the edge's reach (EDGE_MARGIN edge widths plus SLACK_PX
+for the local map's error) of the marker of any of the four squares, i.e. beyond the margin along
+both axes. What stays is a cross along the two lines, four arms of half a square, whose edges give
+the fit 4-5x the edge pixels of the clean cell. One mask serves all corners of an image: a corner's
+arms never reach another corner's left-out pixels (those lie beyond the margin along both of that
+corner's axes, within half a square of it). A corner whose refit fails, or moves more than
+charuco.COINCIDENT_PX (then it is no longer the same X junction), keeps its first fit.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .subpix import EDGE_MARGIN, WINDOW_SQUARES, refine_edge_model
+
+HALF_SQUARE = 0.5           # the cross's arms, in squares along each board axis from the corner
+SLACK_PX = 0.5              # px kept off the markers beyond the edge's reach: the local map's error
+
+
+def marker_side_mask(shape, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray, margin: float,
+                     edge_sigma: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels within HALF_SQUARE of a corner uv (n, 2) along its board axes e_i, e_j
+    (n, 2; one square each) that lie beyond the white margin (squares) along both axes, less the edge's
+    reach of EDGE_MARGIN edge_sigma (n,) + SLACK_PX px measured along each axis's normal: where a
+    marker's pixels, or the blur of its border, can be. Corners with a NaN are skipped."""
+    h, w = shape
+    out = np.zeros(shape, bool)
+    reach = EDGE_MARGIN * np.where(np.isfinite(edge_sigma), edge_sigma, 0.0) + SLACK_PX
+    for c, a, b, d in zip(uv, e_i, e_j, reach):
+        A = np.stack([a, b], -1)
+        det = np.linalg.det(A) if np.isfinite(A).all() and np.isfinite(c).all() else 0.0
+        if abs(det) < 1e-9:
+            continue
+        R = int(np.ceil(HALF_SQUARE * (np.abs(a) + np.abs(b)).max())) + 1
+        x0, y0 = int(round(c[0])), int(round(c[1]))
+        ys, xs = np.mgrid[max(y0 - R, 0):min(y0 + R + 1, h), max(x0 - R, 0):min(x0 + R + 1, w)]
+        Ai = np.linalg.inv(A)
+        rx, ry = xs - c[0], ys - c[1]
+        s = Ai[0, 0] * rx + Ai[0, 1] * ry                   # board coordinates, squares
+        t = Ai[1, 0] * rx + Ai[1, 1] * ry
+        px_s = abs(det) / np.linalg.norm(b)                 # px per square along the normal of the lines s = const
+        px_t = abs(det) / np.linalg.norm(a)
+        near = np.maximum(np.abs(s), np.abs(t)) <= HALF_SQUARE
+        bad = near & ((np.abs(s) - margin) * px_s > -d) & ((np.abs(t) - margin) * px_t > -d)
+        out[ys[bad], xs[bad]] = True
+    return out
+
+
+def refit_cross(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray, k_i: np.ndarray,
+                k_j: np.ndarray, margin: float, edge_sigma: np.ndarray, valid, max_move: float):
+    """The edge model refitted at the corners uv (n, 2; NaN: none) in the cross along their lines
+    (module docstring); e_i, e_j (n, 2) one square along each board axis, k_i, k_j the lines'
+    curvatures, edge_sigma (n,) the first fits' edge widths. Returns (uv, sigma, ok) of the refit,
+    ok False (and NaN) where it failed or moved more than max_move px from uv."""
+    n = len(uv)
+    have = np.isfinite(uv).all(1) & np.isfinite(e_i).all(1) & np.isfinite(e_j).all(1)
+    out, sigma, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
+    if not have.any():
+        return out, sigma, ok
+    idx = np.nonzero(have)[0]
+    mask = ~marker_side_mask(img.shape, uv[idx], e_i[idx], e_j[idx], margin, edge_sigma[idx])
+    if valid is not None:
+        mask &= np.asarray(valid, bool)
+    f = HALF_SQUARE / WINDOW_SQUARES                        # subpix's window spans WINDOW_SQUARES of the vectors
+    fit, sig, good, _ = refine_edge_model(img, uv[idx], f * e_i[idx], f * e_j[idx], k_i[idx], k_j[idx], valid=mask)
+    good &= np.linalg.norm(fit - uv[idx], axis=1) <= max_move
+    out[idx[good]], sigma[idx[good]], ok[idx[good]] = fit[good], sig[good], True
+    return out, sigma, ok
