@@ -63,6 +63,7 @@ MIN_WINDOW_SQUARES = 0.35
 MAX_PASSES = 4            # fits per corner: the window is centred again on the fitted corner
 RECENTRE_PX = 0.02        # ... while the fit moves farther than this from the window's centre
 MAX_ITER = 60
+CHUNK_SPREAD = 1.25       # the corners fitted in one batch have window pixel counts within this ratio
 MAX_MOVE = 1.5            # px from the start, or MAX_MOVE_CELL of the cell height if more: farther, it ran off
 MAX_MOVE_CELL = 0.25
 SIGMA_RANGE = (0.05, 6.0)  # px: plausible edge-profile widths
@@ -105,13 +106,13 @@ def grid_axes(grid: np.ndarray):
     return vecs[0], vecs[1], np.nan_to_num(kaps[0]), np.nan_to_num(kaps[1])
 
 
-def _chunks(order, radius, size):
-    """Split indices (sorted by radius) into chunks of at most `size` whose radii stay within 1.25x
-    of the chunk's first: every window of a chunk is padded to its largest."""
+def _chunks(order, key, size, spread):
+    """Split indices (sorted by key) into chunks of at most `size` whose keys stay within `spread`
+    times the chunk's first."""
     lo = 0
     while lo < len(order):
         hi = lo + 1
-        while hi < len(order) and hi - lo < size and radius[order[hi]] <= 1.25 * radius[order[lo]]:
+        while hi < len(order) and hi - lo < size and key[order[hi]] <= spread * key[order[lo]]:
             hi += 1
         yield order[lo:hi]
         lo = hi
@@ -306,8 +307,11 @@ def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.
     for _pass in range(MAX_PASSES):
         ext = ws * (np.abs(e_i) + np.abs(e_j)).max(1)
         radius = np.clip(np.ceil(ext), MIN_RADIUS, MAX_RADIUS)
-        order = todo[np.argsort(radius[todo], kind="stable")]
-        for sel in _chunks(order, radius, chunk):
+        # batched by the window's pixel count (its parallelogram within the radius box): every window
+        # of a batch is padded to the batch's largest, and each padded pixel costs as much as a real one
+        area = np.minimum((2 * ws) ** 2 * np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0]), (2 * radius + 1) ** 2)
+        order = todo[np.argsort(area[todo], kind="stable")]
+        for sel in _chunks(order, area, chunk, CHUNK_SPREAD):
             res = _fit(img, centre[sel], e_i[sel], e_j[sel], kappa_i[sel], kappa_j[sel], radius[sel], ws[sel], valid)
             out[sel], sigma[sel], ok[sel] = res[0], res[1], res[2]
             for k, v in res[3].items():
