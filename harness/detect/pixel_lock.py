@@ -37,10 +37,11 @@ from scipy.special import ndtr
 HARMONICS = 8                     # harmonics of b(phi) kept (the rest carry < 1e-6 of its power)
 PHASES = 64                       # phases per period at which b is computed
 HALF_SPAN = 6                     # pixel rows each side of the step in the 1-D fit
+FROZEN = 1e-14                    # a 1-D fit whose step fell below this (in m, a and c) is converged: not stepped again
 GN_STEPS = 15                     # Gauss-Newton steps of the 1-D fits (from the true offset: converged to 1e-6 px)
 WIDTHS = np.geomspace(0.18, 3.0, 40)   # the table's edge widths (px): narrower, the 1-D fit degenerates (taken as 0.18)
 TILTS = np.radians(np.linspace(0.0, 45.0, 19))   # the table's edge angles to the nearer pixel axis
-_TABLE = None
+_TABLE = _DONE = None    # the table, filled lazily (_fill)
 
 
 def _ramp2(x, s):
@@ -84,39 +85,56 @@ def _phase_bias(width, tilt: float = 0.0) -> np.ndarray:
     v = np.concatenate([_pixel_values((j[None] - y0[:PHASES, None]) * cs, tilt, np.sqrt(max(w ** 2 - 1.0 / 12.0, 0.0)))
                         for w in widths])                                 # (W * PHASES, rows)
     p = np.stack([np.zeros_like(y0), np.ones_like(y0), y0], -1)          # m, a, c (rows) per phase
+    live = np.arange(len(y0))            # fits still moving: one whose step fell below FROZEN is done
     for _ in range(GN_STEPS):
-        z = (j[None] - p[:, 2:3]) * cs / wd
+        pl, wl = p[live], wd[live]
+        z = (j[None] - pl[:, 2:3]) * cs / wl
         F = ndtr(z)
-        r = v - (p[:, 0:1] + p[:, 1:2] * F)
-        Jf = np.stack([np.ones_like(F), F, -p[:, 1:2] * np.exp(-0.5 * z ** 2) * cs / (np.sqrt(2 * np.pi) * wd)], -1)
+        r = v[live] - (pl[:, 0:1] + pl[:, 1:2] * F)
+        Jf = np.stack([np.ones_like(F), F, -pl[:, 1:2] * np.exp(-0.5 * z ** 2) * cs / (np.sqrt(2 * np.pi) * wl)], -1)
         step = np.linalg.solve(Jf.transpose(0, 2, 1) @ Jf + 1e-12 * np.eye(3), Jf.transpose(0, 2, 1) @ r[..., None])[..., 0]
-        p = p + step
-        if np.abs(step[:, 2]).max() < 1e-10:
+        p[live] = pl + step
+        live = live[np.abs(step).max(1) >= FROZEN]
+        if not len(live):
             break
     out = ((p[:, 2] - y0) * cs).reshape(len(widths), PHASES)
     return out[0] if np.ndim(width) == 0 else out
 
 
+def _fill(cells) -> np.ndarray:
+    """The table, its cells (tilt index, width index) computed where not yet: each 1-D fit steps on
+    its own until it converged (FROZEN), so a cell's value does not depend on the cells computed
+    with it, and only the cells the corners' widths and angles fall between are computed (the
+    whole table took about 0.7 s per process, most of it for widths no corner has)."""
+    global _TABLE, _DONE
+    if _TABLE is None:
+        _TABLE = np.full((len(TILTS), len(WIDTHS), HARMONICS), np.nan)
+        _DONE = np.zeros((len(TILTS), len(WIDTHS)), bool)
+    cells = np.asarray(cells, int).reshape(-1, 2)
+    for t in np.unique(cells[:, 0]):
+        w = np.unique(cells[cells[:, 0] == t, 1])
+        w = w[~_DONE[t, w]]
+        if len(w):
+            f = np.fft.rfft(_phase_bias(WIDTHS[w], TILTS[t]), axis=-1) / PHASES
+            _TABLE[t, w] = 2.0 * np.abs(f[:, 1:HARMONICS + 1]) ** 2       # mean square of 2 Re(f_m e^{i m phi})
+            _DONE[t, w] = True
+    return _TABLE
+
+
 def _table() -> np.ndarray:
     """(len(TILTS), len(WIDTHS), HARMONICS) power P_m of each harmonic m = 1 .. HARMONICS of b."""
-    global _TABLE
-    if _TABLE is None:
-        tab = np.empty((len(TILTS), len(WIDTHS), HARMONICS))
-        for i, t in enumerate(TILTS):
-            f = np.fft.rfft(_phase_bias(WIDTHS, t), axis=-1) / PHASES
-            tab[i] = 2.0 * np.abs(f[:, 1:HARMONICS + 1]) ** 2       # mean square of 2 Re(f_m e^{i m phi})
-        _TABLE = tab
-    return _TABLE
+    ti, wi = np.meshgrid(np.arange(len(TILTS)), np.arange(len(WIDTHS)), indexing="ij")
+    return _fill(np.stack([ti.ravel(), wi.ravel()], -1))
 
 
 def _powers(sigma, alpha):
     """(n, HARMONICS) P_m at widths sigma and angles alpha (rad, to the nearer axis): log P bilinear
     in (alpha, log width) (P falls by orders of magnitude over the widths)."""
-    tab = np.log(_table() + 1e-300)
     x = np.interp(np.log(np.clip(sigma, WIDTHS[0], WIDTHS[-1])), np.log(WIDTHS), np.arange(len(WIDTHS)))
     y = np.interp(np.clip(alpha, 0.0, TILTS[-1]), TILTS, np.arange(len(TILTS)))
     x0 = np.minimum(np.floor(x).astype(int), len(WIDTHS) - 2)
     y0 = np.minimum(np.floor(y).astype(int), len(TILTS) - 2)
+    tab = np.log(_fill([np.stack([y0 + a, x0 + b], -1) for a in (0, 1) for b in (0, 1)]) + 1e-300)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
     return np.exp((1 - fy) * ((1 - fx) * tab[y0, x0] + fx * tab[y0, x0 + 1])
                   + fy * ((1 - fx) * tab[y0 + 1, x0] + fx * tab[y0 + 1, x0 + 1]))
