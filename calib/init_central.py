@@ -110,24 +110,31 @@ def _partial_extrinsics(batch, view, Xb, x, y):
 
 
 def _poly_rows(view, Xb, x, y, rho, M, sign, order, rho_scale):
-    """Linear equations in (a0, a2..aN [scaled], t3 per view) of the two remaining rows, (C, n, ...)."""
+    """Linear equations in (a0, a2..aN [scaled], t3 per view) of the two remaining rows, with their
+    right-hand side as the last column: two (C, n, order + 2) arrays, written in place."""
     X, Y = Xb[:, 0], Xb[:, 1]
-    m = M[:, view]
-    C = m[..., 0] * X + m[..., 1] * Y + m[..., 4]
-    B = m[..., 2] * X + m[..., 3] * Y + m[..., 5]
-    D = sign[:, view] * (m[..., 6] * X + m[..., 7] * Y)
+    col = [M[:, :, j][:, view] for j in range(8)]        # (C, n) each
+    C = col[0] * X + col[1] * Y + col[4]
+    B = col[2] * X + col[3] * Y + col[5]
+    D = sign[:, view] * (col[6] * X + col[7] * Y)
     rs = rho / rho_scale[:, None]
-    pw = np.stack([np.ones_like(rho)] + [rs ** i for i in range(2, order + 1)], axis=-1)
     # y (D + t3) + f B = 0  and  -f C - x (D + t3) = 0,  f = sum a_i rho^i
-    rows1, rhs1 = np.concatenate([B[..., None] * pw, y[..., None]], axis=-1), -y * D
-    rows2, rhs2 = np.concatenate([-C[..., None] * pw, -x[..., None]], axis=-1), x * D
-    return rows1, rhs1, rows2, rhs2
+    E1, E2 = np.empty(x.shape + (order + 2,)), np.empty(x.shape + (order + 2,))
+    mC = -C
+    E1[..., 0], E2[..., 0] = B, mC                       # the a0 column: B * 1, -C * 1
+    for k, i in enumerate(range(2, order + 1), start=1):
+        pw = rs ** i
+        np.multiply(B, pw, out=E1[..., k])
+        np.multiply(mC, pw, out=E2[..., k])
+    E1[..., order], E2[..., order] = y, -x
+    np.multiply(-y, D, out=E1[..., order + 1])
+    np.multiply(x, D, out=E2[..., order + 1])
+    return E1, E2
 
 
-def _sums(batch, r1, b1, r2, b2):
+def _sums(batch, E1, E2):
     """(C, K, m + 1, m + 1): both rows' [equations | rhs] summed over each view."""
-    return batch.gram(np.concatenate([r1, b1[..., None]], axis=-1)) + \
-        batch.gram(np.concatenate([r2, b2[..., None]], axis=-1))
+    return batch.gram(E1) + batch.gram(E2)
 
 
 def _choose_signs(batch, view, Xb, x, y, rho, M, rho_scale):

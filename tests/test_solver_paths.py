@@ -63,8 +63,8 @@ def test_linear_init_solves_the_stacked_least_squares(problem):
     rho = np.hypot(x, y)
     b = ic._Batch(obs.view, obs.n_views, 1)
     M = ic._partial_extrinsics(b, obs.view, obs.Xb, x[None], y[None])
-    r1, b1, r2, b2 = ic._poly_rows(obs.view, obs.Xb, x[None], y[None], rho[None], M, init.sign[None], 4,
-                                   np.array([rho.max()]))
+    E1, E2 = ic._poly_rows(obs.view, obs.Xb, x[None], y[None], rho[None], M, init.sign[None], 4, np.array([rho.max()]))
+    r1, b1, r2, b2 = E1[..., :-1], E1[..., -1], E2[..., :-1], E2[..., -1]
     n, K, p = obs.view.size, obs.n_views, 4
     dense = np.zeros((2 * n, p + K))
     onehot = np.eye(K)[obs.view]
@@ -111,8 +111,8 @@ def test_sign_choice_matches_per_view_least_squares(problem):
     got = ic._choose_signs(b, obs.view, obs.Xb, x[None], y[None], rho[None], M, scale)[0]
     cost = np.full((2, obs.n_views), np.inf)
     for j, s in enumerate((1.0, -1.0)):
-        r1, b1, r2, b2 = ic._poly_rows(obs.view, obs.Xb, x[None], y[None], rho[None], M,
-                                       np.full((1, obs.n_views), s), 2, scale)
+        E1, E2 = ic._poly_rows(obs.view, obs.Xb, x[None], y[None], rho[None], M, np.full((1, obs.n_views), s), 2, scale)
+        r1, b1, r2, b2 = E1[..., :-1], E1[..., -1], E2[..., :-1], E2[..., -1]
         for k in range(obs.n_views):
             m = obs.view == k
             A, rhs = np.vstack([r1[0, m], r2[0, m]]), np.concatenate([b1[0, m], b2[0, m]])
