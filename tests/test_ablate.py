@@ -382,24 +382,30 @@ def test_pipeline_shift_zero_matches_central_and_central_error_grows(shift_sweep
     assert "exceeds the noise 0.1 px (corner noise) at shift scale" in (tmp / "out" / "report.md").read_text()
 
 
-def test_dask_local_cluster_matches_local_pool(shift_sweep, tmp_path):
+@pytest.fixture(scope="module")
+def dask_cluster():
+    """One Dask LocalCluster (2 worker processes) for this file's Dask checks: each sweep is its own
+    client of the scheduler, as sweeps sent to a running cluster are, so a cluster per test would only
+    add its start (about 5 CPU-s: two processes importing distributed and the cell's modules)."""
     distributed = pytest.importorskip("distributed")
-    sw, tmp, _ = shift_sweep
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
-        d = run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, quiet=True)
+        yield cl
+
+
+def test_dask_local_cluster_matches_local_pool(shift_sweep, dask_cluster, tmp_path):
+    sw, tmp, _ = shift_sweep
+    d = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, quiet=True)
     assert d["done"] == 4 and not d["failed"]
     assert (tmp_path / "dask" / "results.csv").read_bytes() == (tmp / "out" / "results.csv").read_bytes()
 
 
-def test_dask_path_runs_toy_cells_like_the_pool(tmp_path):
-    distributed = pytest.importorskip("distributed")
+def test_dask_path_runs_toy_cells_like_the_pool(dask_cluster, tmp_path):
     sw = parse(TOY)
     run_sweep(sw, tmp_path / "pool", workers=2, cell_fn=toy_cell, quiet=True, report=False)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
-        part = run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
-                                max_cells=4, quiet=True, report=False)
-        rest = run_sweep(sw, tmp_path / "dask", scheduler=cl.scheduler_address, cell_fn=toy_cell,
-                                quiet=True, report=False)
+    part = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, cell_fn=toy_cell,
+                     max_cells=4, quiet=True, report=False)
+    rest = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, cell_fn=toy_cell,
+                     quiet=True, report=False)
     assert part["ran"] == 4 and rest["ran"] == 8 and not rest["failed"]
     assert (tmp_path / "pool" / "results.csv").read_bytes() == (tmp_path / "dask" / "results.csv").read_bytes()
 
