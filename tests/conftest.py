@@ -7,15 +7,20 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HHCAL_SHARED", ROOT.parent / "shared"))
 
-# Under pytest-xdist (`-n 2 --dist loadgroup --no-loadscope-reorder`, README): a test that uses a
-# module-scoped fixture of its file (a render, a detection, a study) runs in one worker with the rest of
-# its file, so that fixture is computed once; the tests that read the real image sets' detections
-# (real_sets below: tests/test_detect.py and tests/test_calib_real.py) run in one worker together, so
-# those are made once per run; every other test is handed out on its own. Files holding minutes of such
-# work go first (measured, README's test profile), so that no worker is left alone on a long file at the
-# end. Only grouping and order change, never a test.
-FIRST = ("test_gates.py", "test_detect.py", "test_calib_real.py", "test_cli.py", "test_traced.py",
-         "test_ablate.py", "test_render.py")
+# Under pytest-xdist (`-n 2 --dist loadgroup --no-loadscope-reorder`, README): the tests of a file that
+# share a module-scoped fixture of that file (a render, a detection, a study), directly or through another
+# such fixture, run in one worker, so that fixture is computed once; one group per set of tests linked by
+# such fixtures, not per file, so that a file's independent fixtures (test_detect's rendered scenes, its
+# 32-board set, its rim set) go to whichever worker is free. The tests that read the real image sets'
+# detections (real_sets below: tests/test_detect.py and tests/test_calib_real.py) run in one worker
+# together, so those are made once per run; every other test is handed out on its own. The work is handed
+# out longest first (files in the order of their CPU seconds, measured with HHCAL_TEST_CPU_LOG: README's
+# test profile), so that no worker is left alone with a long group or a Monte Carlo at the end. Only
+# grouping and order change, never a test.
+FIRST = ("test_gates.py", "test_detect.py", "test_calib_real.py", "test_ablate.py", "test_calib_pupil.py",
+         "test_calib.py", "test_crossval.py", "test_uncertainty.py", "test_cli.py", "test_aperture_study.py",
+         "test_render.py", "test_detect_random.py", "test_data_safety.py", "test_traced.py", "test_charuco.py",
+         "test_colour.py")
 REAL_GROUP = "real_sets"
 
 # Under pytest-xdist both cores are already busy with one test each: a data set's images are detected
@@ -27,22 +32,51 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ.setdefault("HHCAL_DETECT_JOBS", "1")
 
 
-def _uses_module_fixture(item) -> bool:
+def _module_fixtures(item) -> set:
+    """The fixtures of item's own file with a scope wider than a test that item needs (directly or
+    through other fixtures)."""
     info = getattr(item, "_fixtureinfo", None)
     if info is None:
-        return False
-    return any(fd.scope != "function" and fd.baseid.endswith(".py")      # defined in the test file itself
-               for defs in info.name2fixturedefs.values() for fd in defs)
+        return set()
+    return {name for name, defs in info.name2fixturedefs.items()
+            if any(fd.scope != "function" and fd.baseid.endswith(".py") for fd in defs)}
+
+
+def xdist_groups(items) -> dict:
+    """nodeid -> xdist group of the items that share a computed fixture (see above); items in none are
+    left out. Within a file, tests are linked when they need a common module fixture (union-find)."""
+    groups, parent = {}, {}
+
+    def find(x):
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    needs = {}
+    for it in items:
+        if REAL_GROUP in getattr(it, "fixturenames", ()):
+            groups[it.nodeid] = REAL_GROUP
+            continue
+        fx = {(Path(str(it.fspath)).name, name) for name in _module_fixtures(it)}
+        if fx:
+            needs[it.nodeid] = fx
+            first, *rest = sorted(fx)
+            for other in rest:
+                parent[find(other)] = find(first)
+    for nodeid, fx in needs.items():
+        file, name = find(next(iter(fx)))
+        groups[nodeid] = f"{file}::{name}"
+    return groups
 
 
 def pytest_collection_modifyitems(config, items):
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
+    groups = xdist_groups(items)
     for it in items:
-        if "real_sets" in getattr(it, "fixturenames", ()):
-            it.add_marker(pytest.mark.xdist_group(REAL_GROUP))
-        elif _uses_module_fixture(it):
-            it.add_marker(pytest.mark.xdist_group(Path(str(it.fspath)).name))
+        if it.nodeid in groups:
+            it.add_marker(pytest.mark.xdist_group(groups[it.nodeid]))
     rank = {name: k for k, name in enumerate(FIRST)}
     items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(FIRST)))   # stable: order in a file kept
 
