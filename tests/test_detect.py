@@ -157,22 +157,36 @@ def _write_truncated_exr(path):
     path.write_bytes(data[: len(data) // 2])
 
 
-def test_cli_exits_nonzero_when_no_image_has_a_board(tmp_path):
+def _hhcal_status(capsys, *argv):
+    """`hhcal ARGV` through harness.cli.main in this process (the console script's entry point; a
+    process start costs about 1.5 CPU-s of imports, and `python -m harness.cli` itself runs in
+    tests/test_data_safety.py): (exit status, stderr). argparse's errors exit through SystemExit; any
+    other exception fails the test, as a traceback on stderr did."""
+    from harness.cli import main
+
+    capsys.readouterr()
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as exc:
+        rc = exc.code
+    return rc, capsys.readouterr().err
+
+
+def test_cli_exits_nonzero_when_no_image_has_a_board(tmp_path, capsys):
     d = tmp_path / "imgs"
     d.mkdir()
     cv2.imwrite(str(d / "blank.png"), np.full((120, 160), 90, np.uint8))
     (d / "junk.jpg").write_bytes(b"\xff\xd8\xff garbage")
     out = tmp_path / "c.csv"
-    p = subprocess.run([sys.executable, "-m", "harness.cli", "detect", str(d), "--inner", "9", "6",
-                        "--square-mm", "100", "--out", str(out), "--quiet"], capture_output=True, text=True)
-    assert p.returncode == 1 and "no image had a board" in p.stderr
+    rc, err = _hhcal_status(capsys, "detect", d, "--inner", 9, 6, "--square-mm", 100, "--out", out, "--quiet")
+    assert rc == 1 and "no image had a board" in err
     rep = pd.read_csv(tmp_path / "c_images.csv")
     assert len(rep) == 2 and not rep["ok"].any() and rep["reason"].notna().all()
 
 
-def test_cli_folder_without_board_size_is_a_one_line_error(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "harness.cli", "detect", str(tmp_path)], capture_output=True, text=True)
-    assert p.returncode == 2 and "--inner" in p.stderr and "Traceback" not in p.stderr
+def test_cli_folder_without_board_size_is_a_one_line_error(tmp_path, capsys):
+    rc, err = _hhcal_status(capsys, "detect", tmp_path)
+    assert rc == 2 and "--inner" in err and len(err.strip().splitlines()) == 1, err
 
 
 # --- rendered hyper-hemispherical boards against truth ----------------------------------------------
