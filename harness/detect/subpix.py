@@ -69,8 +69,11 @@ MAX_MOVE_CELL = 0.25
 SIGMA_RANGE = (0.05, 6.0)  # px: plausible edge-profile widths
 P = 12                    # cx, cy, phi1, kappa1, phi2, kappa2, sigma, m, gx, gy, a, delta
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
-SATURATE = 10.0           # edge widths: farther from an edge its profile and density are taken as saturated (_cdf)
-_CDF_LOW = float(ndtr(-SATURATE))
+# Farther than SATURATE edge widths from an edge, its profile and density take their values there:
+# no product of the model's terms then underflows to subnormal numbers (each costs a microcode
+# assist); ndtr(SATURATE) is 1.0 and ndtr(-SATURATE) 7.6e-24, below any pixel value's rounding, as
+# the Gaussian density there is below any Jacobian entry's
+SATURATE = 10.0
 MAX_BLOOM = 0.45          # |delta| as a fraction of the cell height: beyond, it is not a corner
 MIN_CONTRAST_RMS = 3.0    # the squares' contrast must exceed this many residual rms: else no corner was fitted
 
@@ -130,15 +133,6 @@ def _cell_height(e_i, e_j):
     return det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
 
 
-def _cdf(x):
-    """ndtr(x) (the normal CDF) with x clipped to [-SATURATE, SATURATE]: the pixels farther than that
-    many edge widths from the edge take its saturated value without evaluating ndtr (its costliest
-    term), and no product of the model's terms underflows to subnormal numbers (each costs a
-    microcode assist): ndtr(SATURATE) is 1.0 and ndtr(-SATURATE) 7.6e-24, below any pixel value's
-    rounding, as the edge's Gaussian density there is below any Jacobian entry's (_jacobian)."""
-    return ndtr(np.clip(x, -SATURATE, SATURATE))
-
-
 def _values(p, ox, oy, x0):
     """Model values (n, M) at pixel offsets (ox, oy) (n, M) from x0 (n, 2), and the per-pixel terms
     the Jacobian reuses (_jacobian): the two edges' terms, B, contrast and edge width.
@@ -159,12 +153,26 @@ def _edges(p, ox, oy, x0):
     parts = []
     for phi, kap in ((p[:, 2:3], p[:, 3:4]), (p[:, 4:5], p[:, 5:6])):
         cs, sn = np.cos(phi), np.sin(phi)
-        a_ = cs * rx + sn * ry                   # n . r
-        b_ = -sn * rx + cs * ry                  # t . r
-        rr = a_ ** 2 + b_ ** 2
-        d = a_ + 0.5 * kap * rr                  # = 0 on the circle through c with normal n, curvature kap
-        pp, qq = (d - dl) / sig, (-d - dl) / sig
-        parts.append((cs, sn, b_, rr, kap, pp, qq, _cdf(pp), _cdf(qq)))
+        # in place, the arithmetic of: a = n . r, b = t . r, rr = a^2 + b^2, d = a + kappa / 2 rr (0 on
+        # the circle through c with normal n and curvature kappa), p = (d - delta) / sigma, q = (-d - delta) / sigma
+        a_, tmp = cs * rx, sn * ry
+        a_ += tmp
+        b_ = -sn * rx
+        np.multiply(cs, ry, out=tmp)
+        b_ += tmp
+        rr = a_ * a_
+        np.multiply(b_, b_, out=tmp)
+        rr += tmp
+        d = np.multiply(0.5 * kap, rr, out=tmp)
+        d += a_
+        pp = np.subtract(d, dl, out=a_)
+        pp /= sig
+        qq = np.negative(d, out=d)
+        qq -= dl
+        qq /= sig
+        for x in (pp, qq):                       # saturated beyond SATURATE edge widths (see there)
+            np.clip(x, -SATURATE, SATURATE, out=x)
+        parts.append((cs, sn, b_, rr, kap, pp, qq, ndtr(pp), ndtr(qq)))
     (*_u1, P1, Q1), (*_u2, P2, Q2) = parts
     B = P1 * Q2 + Q1 * P2
     return rx, ry, parts, B, p[:, 10:11], sig, ox, oy
@@ -190,7 +198,6 @@ def _jacobian(terms, w=None):
     dens = []
     for x in (p1, q1, p2, q2):
         g = x * x
-        np.minimum(g, SATURATE ** 2, out=g)
         g *= -0.5
         np.exp(g, out=g)
         g *= scale
@@ -243,19 +250,18 @@ def _model(p, ox, oy, x0, with_jac, w=None):
 
 
 def _patches(img, c0, e_i, e_j, radius, ws, valid=None):
-    """Pixel offsets, values and masks of each corner's window (padded to a common size)."""
+    """Pixel offsets, values and masks of each corner's window (padded to a common size): the
+    window's pixels in the order of their (2R + 1)^2 box, then padding (mask 0, the box's first
+    pixel: any finite values, since every term of the fit is weighted by the mask)."""
     n = len(c0)
     R = int(radius.max())
     off = np.arange(-R, R + 1)
-    oy, ox = np.meshgrid(off, off, indexing="ij")
-    ox = np.broadcast_to(ox.ravel(), (n, ox.size)).astype(np.float64)
-    oy = np.broadcast_to(oy.ravel(), (n, oy.size)).astype(np.float64)
+    oyb, oxb = (g.ravel().astype(np.float64) for g in np.meshgrid(off, off, indexing="ij"))   # (B,) box offsets
     x0 = np.round(c0)
-    px = (x0[:, 0:1] + ox).astype(int)
-    py = (x0[:, 1:2] + oy).astype(int)
+    px = (x0[:, 0:1] + oxb).astype(int)
+    py = (x0[:, 1:2] + oyb).astype(int)
     h, w = img.shape
     inside = (px >= 0) & (py >= 0) & (px < w) & (py < h)
-    vals = img[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)].astype(np.float64)
     if valid is not None:
         inside &= valid[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)]
     # board coordinates of each pixel from the local affine map [e_i e_j]
@@ -263,17 +269,23 @@ def _patches(img, c0, e_i, e_j, radius, ws, valid=None):
     det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
     good = np.isfinite(det) & (np.abs(det) > 1e-9)
     Ainv = np.linalg.inv(np.where(good[:, None, None], A, np.eye(2)))
-    rx = ox - (c0[:, 0:1] - x0[:, 0:1])
-    ry = oy - (c0[:, 1:2] - x0[:, 1:2])
+    rx = oxb - (c0[:, 0:1] - x0[:, 0:1])
+    ry = oyb - (c0[:, 1:2] - x0[:, 1:2])
     s = Ainv[:, 0, 0:1] * rx + Ainv[:, 0, 1:2] * ry
     t = Ainv[:, 1, 0:1] * rx + Ainv[:, 1, 1:2] * ry
     mask = (inside & (np.abs(s) <= ws[:, None]) & (np.abs(t) <= ws[:, None])
             & (np.maximum(np.abs(rx), np.abs(ry)) <= radius[:, None]) & good[:, None])
     # keep only the window's pixels (each row padded to the longest window of the chunk)
-    m = int(mask.sum(1).max()) if n else 0
-    keep = np.argsort(~mask, axis=1, kind="stable")[:, :max(m, 1)]
-    take = lambda a: np.take_along_axis(a, keep, axis=1)  # noqa: E731
-    return take(ox), take(oy), x0, take(vals), take(mask).astype(np.float64)
+    count = mask.sum(1)
+    m = max(int(count.max()) if n else 0, 1)
+    rows, cols = np.nonzero(mask)                                  # row by row, each row's in box order
+    keep = np.zeros((n, m), int)
+    keep[rows, np.arange(len(rows)) - np.repeat(np.cumsum(count) - count, count)] = cols
+    wk = (np.arange(m) < count[:, None]).astype(np.float64)
+    ox, oy = oxb[keep], oyb[keep]
+    vals = img[np.clip(np.take_along_axis(py, keep, 1), 0, h - 1),
+               np.clip(np.take_along_axis(px, keep, 1), 0, w - 1)].astype(np.float64)
+    return ox, oy, x0, vals, wk
 
 
 def refine_edge_model(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray,
