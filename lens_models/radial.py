@@ -29,7 +29,6 @@ _NEWTON_FAST = 3        # unguarded Newton steps of the fast path (quadratic fro
 _CHUNK = 32768          # project solves in chunks that stay in cache (2x faster at 1e6 points)
 _NEAR_CHUNK = 256       # points per chunk of the near-pupil bracketing scan
 _BISECT_STEPS = 60      # halvings of the scan cell where Z reaches max_zenith_deg
-_BISECT_DEPTH = 5       # halvings per meridian call (2^5 - 1 midpoints evaluated at once)
 
 
 def ocam_poly(poly) -> np.ndarray:
@@ -107,33 +106,24 @@ class RadialModel(LensModel):
         self._inv_scale = (_INV_NODES - 1) / self._theta_max if self._theta_max > 0 else 0.0
         self._near_radius = self._caustic_radius(t, shift) if self._pupil_extent > 0 else 0.0
 
-    def _bisect_zenith(self, a, b, zmax, steps=_BISECT_STEPS, depth=_BISECT_DEPTH):
-        """60 halvings of [a, b] on Z(rho) >= zmax (Z(a) < zmax <= Z(b)); the last a.
+    def _bisect_zenith(self, a, b, zmax, steps=_BISECT_STEPS):
+        """`steps` halvings of [a, b] on Z(rho) >= zmax (Z(a) < zmax <= Z(b)); the last a.
 
-        Each round evaluates the 2^depth - 1 midpoints the next `depth` halvings can visit (the
-        same numbers 0.5 (lo + hi) as one halving at a time) in one meridian call, then walks
-        them: the same sequence of brackets, in a quarter of the calls (issue 19: a working
-        model is built at every solver evaluation)."""
-        done = 0
-        while done < steps:
-            d = min(depth, steps - done)
-            # the midpoints level by level, in heap order: node i's children are 2i + 1, 2i + 2
-            lo, hi, mids = [a], [b], []
-            for _ in range(d):
-                m = [0.5 * (l + h) for l, h in zip(lo, hi)]
-                mids += m
-                lo, hi = [v for l, mm in zip(lo, m) for v in (l, mm)], [v for mm, h in zip(m, hi) for v in (mm, h)]
-            _, _, mr, mz = self.meridian(np.array(mids))
-            up = np.arctan2(mr, mz) >= zmax
-            i = 0
-            for _ in range(d):
-                if up[i]:
-                    b = mids[i]
-                    i = 2 * i + 1
-                else:
-                    a = mids[i]
-                    i = 2 * i + 2
-            done += d
+        Stops once the midpoint rounds onto a or b (after that halving the bracket never changes
+        again, whatever Z says: the same a as all `steps` halvings, bit for bit), which happens
+        after about 43 halvings of a scan cell; the midpoints go to meridian as float64 scalars,
+        not 0-d arrays (the same arithmetic, less overhead: a working model is built at every
+        solver evaluation, issue 19)."""
+        for _ in range(steps):
+            m = 0.5 * (a + b)
+            frozen = m == a or m == b
+            _, _, mr, mz = self.meridian(np.float64(m))
+            if np.arctan2(mr, mz) >= zmax:
+                b = m
+            else:
+                a = m
+            if frozen:
+                break
         return a
 
     def _caustic_radius(self, t, shift):

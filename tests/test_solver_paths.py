@@ -154,9 +154,9 @@ def _plain_bisection(model, a, b, zmax):
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_zenith_bisection_in_rounds_equals_one_halving_at_a_time(seed):
-    """rho_max of random ocam / AME / axial / raytable lenses: the batched bisection returns exactly the
-    plain bisection's last lower bound (a working model is built at every solver evaluation)."""
+def test_zenith_bisection_stopped_when_frozen_equals_sixty_halvings(seed):
+    """rho_max of random ocam / AME / axial / raytable lenses: the bisection that stops once frozen,
+    on scalars, returns exactly the plain 60 halvings' last lower bound on 0-d arrays."""
     rng = np.random.default_rng(seed)
     base = lm.resolve(f"pancam_like@{rng.uniform(0.2, 1.0):.3f}")
     w = base.image_size[0]
