@@ -427,8 +427,8 @@ def test_marker_pixels_stay_out_of_the_fit(warped_fits):
     from harness.detect.charuco_refine import HALF_SQUARE, SLACK_PX, marker_side_mask
     from harness.detect.subpix import EDGE_MARGIN
 
-    for board, img, truth, xy, (e_i, e_j, _, _), (f1, s1, ok1, info), _ in warped_fits:
-        cut = marker_side_mask(img.shape, truth, e_i, e_j, board.margin, info["edge_sigma"])
+    for board, img, truth, xy, (e_i, e_j, k_i, k_j), (f1, s1, ok1, info), _ in warped_fits:
+        cut = marker_side_mask(img.shape, truth, e_i, e_j, board.margin, info["edge_sigma"], k_i, k_j)
         fx, fy = xy[0] / board.square_mm + 1.0, xy[1] / board.square_mm + 1.0
         p, q = np.floor(fx).astype(int), np.floor(fy).astype(int)
         inside = (p >= 0) & (p < board.squares[0]) & (q >= 0) & (q < board.squares[1])

@@ -438,6 +438,8 @@ def _refit_along_lines(img, board: CharucoBoard, uv, sigma, look, marker_axes, v
     m_i, m_j = marker_axes
     use_m = np.isfinite(m_i).all(1) & np.isfinite(m_j).all(1)
     e_i, e_j = np.where(use_m[:, None], m_i, g_i), np.where(use_m[:, None], m_j, g_j)
+    k_i = k_i * np.where((e_i * g_i).sum(1) < 0, -1.0, 1.0)      # a curvature's sign goes with its line's normal
+    k_j = k_j * np.where((e_j * g_j).sum(1) < 0, -1.0, 1.0)
     fit, sig, ok = refit_cross(img, uv, e_i, e_j, k_i, k_j, board.margin, look[:, 1], valid, COINCIDENT_PX)
     out, s = uv.copy(), sigma.copy()
     out[ok], s[ok] = fit[ok], sig[ok]

@@ -15,9 +15,9 @@ between a black square and the white margin of the next white square, clean to t
 along it, and only the markers' pixels lie off it. So the last fit takes every pixel within
 HALF_SQUARE of the corner along both board axes (half the way to the next corner; the neighbour
 corner's own cross ends where this one's begins) and leaves out those beside a marker: the pixels
-whose board coordinates put them within the edge's reach (EDGE_MARGIN edge widths plus SLACK_PX
-for the local map's error) of the marker of any of the four squares, i.e. beyond the margin along
-both axes. What stays is a cross along the two lines, four arms of half a square, whose edges give
+that lie farther than the margin from both lines (the lines curved as in the edge model), less the
+edge's reach (EDGE_MARGIN edge widths plus SLACK_PX for the local map's error): the marker of any
+of the four squares. What stays is a cross along the two lines, four arms of half a square, whose edges give
 the fit 4-5x the edge pixels of the clean cell. One mask serves all corners of an image: a corner's
 arms never reach another corner's left-out pixels (those lie beyond the margin along both of that
 corner's axes, within half a square of it). A corner whose refit fails, or moves more than
@@ -34,15 +34,20 @@ SLACK_PX = 0.5              # px kept off the markers beyond the edge's reach: t
 
 
 def marker_side_mask(shape, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray, margin: float,
-                     edge_sigma: np.ndarray) -> np.ndarray:
+                     edge_sigma: np.ndarray, k_i=None, k_j=None) -> np.ndarray:
     """(H, W) bool: the pixels within HALF_SQUARE of a corner uv (n, 2) along its board axes e_i, e_j
-    (n, 2; one square each) that lie beyond the white margin (squares) along both axes, less the edge's
-    reach of EDGE_MARGIN edge_sigma (n,) + SLACK_PX px measured along each axis's normal: where a
-    marker's pixels, or the blur of its border, can be. Corners with a NaN are skipped."""
+    (n, 2; one square each) that lie farther than the white margin from both of its lines, less the
+    edge's reach of EDGE_MARGIN edge_sigma (n,) + SLACK_PX px: where a marker's pixels, or the blur of
+    its border, can be. Each line's distance is that of the edge model (subpix): the line along e_i a
+    circle through the corner with normal perp(e_i) and curvature k_i (n,; 0: straight), so a curved
+    line's strip follows it (at 125 deg, squares of 50-70 px, the straight strip let a marker's border
+    into the arm's last 4 px). Corners with a NaN are skipped."""
     h, w = shape
     out = np.zeros(shape, bool)
     reach = EDGE_MARGIN * np.where(np.isfinite(edge_sigma), edge_sigma, 0.0) + SLACK_PX
-    for c, a, b, d in zip(uv, e_i, e_j, reach):
+    k_i = np.zeros(len(uv)) if k_i is None else np.nan_to_num(np.asarray(k_i, float))
+    k_j = np.zeros(len(uv)) if k_j is None else np.nan_to_num(np.asarray(k_j, float))
+    for c, a, b, d, ka, kb in zip(uv, e_i, e_j, reach, k_i, k_j):
         A = np.stack([a, b], -1)
         det = np.linalg.det(A) if np.isfinite(A).all() and np.isfinite(c).all() else 0.0
         if abs(det) < 1e-9:
@@ -54,10 +59,13 @@ def marker_side_mask(shape, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray, ma
         rx, ry = xs - c[0], ys - c[1]
         s = Ai[0, 0] * rx + Ai[0, 1] * ry                   # board coordinates, squares
         t = Ai[1, 0] * rx + Ai[1, 1] * ry
-        px_s = abs(det) / np.linalg.norm(b)                 # px per square along the normal of the lines s = const
-        px_t = abs(det) / np.linalg.norm(a)
+        rr = rx ** 2 + ry ** 2
+        d_i = np.abs((-a[1] * rx + a[0] * ry) / np.linalg.norm(a) + 0.5 * ka * rr)    # px from the line along e_i
+        d_j = np.abs((-b[1] * rx + b[0] * ry) / np.linalg.norm(b) + 0.5 * kb * rr)
+        m_i = margin * abs(det) / np.linalg.norm(a)           # the margin in px along each line's normal
+        m_j = margin * abs(det) / np.linalg.norm(b)
         near = np.maximum(np.abs(s), np.abs(t)) <= HALF_SQUARE
-        bad = near & ((np.abs(s) - margin) * px_s > -d) & ((np.abs(t) - margin) * px_t > -d)
+        bad = near & (d_i - m_i > -d) & (d_j - m_j > -d)
         out[ys[bad], xs[bad]] = True
     return out
 
@@ -74,7 +82,7 @@ def refit_cross(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarra
     if not have.any():
         return out, sigma, ok
     idx = np.nonzero(have)[0]
-    mask = ~marker_side_mask(img.shape, uv[idx], e_i[idx], e_j[idx], margin, edge_sigma[idx])
+    mask = ~marker_side_mask(img.shape, uv[idx], e_i[idx], e_j[idx], margin, edge_sigma[idx], k_i[idx], k_j[idx])
     if valid is not None:
         mask &= np.asarray(valid, bool)
     f = HALF_SQUARE / WINDOW_SQUARES                        # subpix's window spans WINDOW_SQUARES of the vectors
