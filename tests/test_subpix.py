@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from harness.detect import edge_model as E
 from harness.detect import subpix as S
 
 
@@ -63,13 +64,13 @@ def test_model_jacobian_matches_finite_differences():
     o = np.arange(-6, 7.0)
     oy, ox = np.meshgrid(o, o, indexing="ij")
     ox, oy = np.tile(ox.ravel(), (n, 1)), np.tile(oy.ravel(), (n, 1))
-    _, J = S._model(p, ox, oy, x0, True)
+    _, J = E.model(p, ox, oy, x0, True)
     for k in range(S.P):
         h = 1e-6
         pp, pm = p.copy(), p.copy()
         pp[:, k] += h
         pm[:, k] -= h
-        fd = (S._model(pp, ox, oy, x0, False)[0] - S._model(pm, ox, oy, x0, False)[0]) / (2 * h)
+        fd = (E.model(pp, ox, oy, x0, False)[0] - E.model(pm, ox, oy, x0, False)[0]) / (2 * h)
         assert np.abs(J[:, k] - fd).max() < 1e-6 * max(1.0, np.abs(fd).max()), S.P
 
 
@@ -151,7 +152,7 @@ def test_reported_sigma_matches_the_scatter_when_the_image_is_the_model():
     yy, xx = np.mgrid[0:41, 0:41].astype(float)
     phi_i, phi_j = np.arctan2(e_i[0, 0], -e_i[0, 1]), np.arctan2(e_j[0, 0], -e_j[0, 1])
     p = np.array([[c[0], c[1], phi_i, 0.008, phi_j, -0.012, 0.8, 0.1, 0.0, 0.0, 0.8, 0.0]])
-    clean = S._model(p, xx.ravel()[None], yy.ravel()[None], np.zeros((1, 2)), False)[0].reshape(41, 41)
+    clean = E.model(p, xx.ravel()[None], yy.ravel()[None], np.zeros((1, 2)), False)[0].reshape(41, 41)
     _assert_sigma_is_the_scatter(clean, c, (e_i, e_j))
 
 
@@ -293,3 +294,69 @@ def test_a_corner_fit_does_not_depend_on_the_corners_batched_with_it():
         assert abs(alone[1][0] - together[1][k]) < 1e-9 * together[1][k]
 
 
+
+
+def test_damped_systems_are_solved_by_lu_and_singular_ones_alone_by_least_squares():
+    """The LM step (subpix._solve): a batch of random 12 x 12 symmetric systems, well-conditioned
+    ones mixed with singular ones (rank 6-11), gives each well-conditioned system np.linalg.solve's
+    answer alone and each singular one np.linalg.lstsq's: one singular matrix no longer sends the
+    whole batch to least squares."""
+    rng = np.random.default_rng(5)
+    mats, rhs, singular = [], [], []
+    for k in range(40):
+        rank = S.P if rng.random() < 0.7 else int(rng.integers(6, S.P))
+        A = rng.normal(size=(S.P, rank)) * np.exp(rng.uniform(-3, 3, rank))
+        H = A @ A.T
+        if rank < S.P:
+            H[:, -1] = H[-1, :] = 0.0            # an exactly zero row and column: LU finds a zero pivot
+        mats.append(H)
+        rhs.append(rng.normal(size=S.P))
+        singular.append(rank < S.P)
+    Hd, g = np.array(mats), np.array(rhs)
+    assert any(singular) and not all(singular)
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(Hd, g[..., None])
+    x = S._solve(Hd, g)
+    for k in range(len(mats)):
+        ref = np.linalg.lstsq(Hd[k], g[k], rcond=None)[0] if singular[k] else np.linalg.solve(Hd[k], g[k])
+        assert np.array_equal(x[k], ref)
+        if not singular[k]:                      # and it solves the system
+            assert np.allclose(Hd[k] @ x[k], g[k], rtol=1e-6, atol=1e-8 * np.abs(Hd[k]).max())
+
+
+def test_window_pixels_are_those_within_the_squares_and_the_radius():
+    """subpix._patches against a direct per-corner selection: for random corners, square vectors,
+    radii and window sizes (some windows cut by the image's edge or by an invalid region), each
+    corner's kept pixels are exactly the box pixels inside the image and the valid mask whose board
+    coordinates lie within ws squares along both axes and within the radius, in box order, with
+    their image values; the padding after them has weight 0."""
+    rng = np.random.default_rng(9)
+    img = rng.uniform(0, 1, (60, 70)).astype(np.float32)
+    valid = np.ones(img.shape, bool)
+    valid[:, 55:] = False
+    n = 12
+    c0 = rng.uniform([-3, -3], [73, 63], (n, 2))
+    ang = rng.uniform(0, np.pi, n)
+    e_i = np.stack([np.cos(ang), np.sin(ang)], -1) * rng.uniform(5, 15, (n, 1))
+    ang2 = ang + rng.uniform(0.6, 2.5, n)
+    e_j = np.stack([np.cos(ang2), np.sin(ang2)], -1) * rng.uniform(5, 15, (n, 1))
+    radius = rng.integers(3, 12, n).astype(float)
+    ws = rng.uniform(0.35, 0.75, n)
+    ox, oy, x0, vals, w = S._patches(img, c0, e_i, e_j, radius, ws, valid)
+    R = int(radius.max())
+    for k in range(n):
+        A = np.stack([e_i[k], e_j[k]], -1)
+        want = []
+        for dy in range(-R, R + 1):
+            for dx in range(-R, R + 1):
+                x, y = int(np.round(c0[k, 0])) + dx, int(np.round(c0[k, 1])) + dy
+                r = np.array([dx, dy]) - (c0[k] - np.round(c0[k]))
+                st = np.linalg.solve(A, r)
+                if (0 <= x < 70 and 0 <= y < 60 and valid[y, x] and np.abs(st).max() <= ws[k] + 1e-12
+                        and np.abs(r).max() <= radius[k]):
+                    want.append((dx, dy, img[y, x]))
+        m = int(w[k].sum())
+        assert m == len(want) and np.all(w[k, :m] == 1) and np.all(w[k, m:] == 0)
+        got = list(zip(ox[k, :m], oy[k, :m], vals[k, :m]))
+        assert [(a, b) for a, b, _ in got] == [(a, b) for a, b, _ in want]
+        assert np.array_equal([v for *_, v in got], [v for *_, v in want])

@@ -7,6 +7,7 @@ error). One job per module, imports pointing down this list:
     images.py         reading an image, its 8-bit copy, a folder of images, the board of a folder
     region.py         which pixels are image: measured from the image, or the user's mask or circle
     grid.py           geometry of a found grid: handedness, spacing, predictions, extension, row check
+    edge_model.py     the edge model of a corner (subpix fits it): values and Jacobian, batched
     subpix.py         the edge-model fit of one corner (curved lines, symmetric profile, sigma_px)
     refine.py         subpixel refinement: cornerSubPix windows from the spacing, then subpix
     grow.py           the grow finder (saddle points linked along board edges)

@@ -34,8 +34,9 @@ blind detection.
 
 All corners are solved together by a batched Levenberg-Marquardt on the 12 parameters (analytic
 Jacobian, checked against finite differences in tests/test_subpix.py), each corner independently of
-the others in its batch (a test); the Jacobian and the normal equations are formed only at
-accepted steps, from the terms the trial's model values computed. The corner's standard
+the others in its batch (a test); the model, its Jacobian and their arithmetic are edge_model.py's;
+the Jacobian and the normal equations are formed only in iterations where a step is accepted, from
+the terms the trial's model values computed, and each batch holds windows of like pixel counts. The corner's standard
 deviation (sigma_px, per coordinate) has two parts: the noise, from the sandwich H^-1 (sum_m r_m^2
 J_m^T J_m) H^-1, H = J^T J, since the noise of a render sits on the edge pixels only; and the
 erf profile's pixel locking on a sharp image (pixel_lock.py), a fixed error that no residual shows
@@ -48,11 +49,9 @@ its start) keeps the start position and says so in `ok`.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from scipy.special import ndtr
 
+from .edge_model import P, edge_terms, jacobian, linear_values, model_values
 from .pixel_lock import lock_covariance
 
 WINDOW_SQUARES = 0.75     # pixels within this many squares of the corner along each board axis
@@ -67,13 +66,6 @@ CHUNK_SPREAD = 1.25       # the corners fitted in one batch have window pixel co
 MAX_MOVE = 1.5            # px from the start, or MAX_MOVE_CELL of the cell height if more: farther, it ran off
 MAX_MOVE_CELL = 0.25
 SIGMA_RANGE = (0.05, 6.0)  # px: plausible edge-profile widths
-P = 12                    # cx, cy, phi1, kappa1, phi2, kappa2, sigma, m, gx, gy, a, delta
-_INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
-# Farther than SATURATE edge widths from an edge, its profile and density take their values there:
-# no product of the model's terms then underflows to subnormal numbers (each costs a microcode
-# assist); ndtr(SATURATE) is 1.0 and ndtr(-SATURATE) 7.6e-24, below any pixel value's rounding, as
-# the Gaussian density there is below any Jacobian entry's
-SATURATE = 10.0
 MAX_BLOOM = 0.45          # |delta| as a fraction of the cell height: beyond, it is not a corner
 MIN_CONTRAST_RMS = 3.0    # the squares' contrast must exceed this many residual rms: else no corner was fitted
 
@@ -131,122 +123,6 @@ def _cell_height(e_i, e_j):
     through the corner to its parallel neighbour."""
     det = np.abs(e_i[:, 0] * e_j[:, 1] - e_i[:, 1] * e_j[:, 0])
     return det / np.maximum(np.maximum(np.linalg.norm(e_i, axis=1), np.linalg.norm(e_j, axis=1)), 1e-9)
-
-
-def _values(p, ox, oy, x0):
-    """Model values (n, M) at pixel offsets (ox, oy) (n, M) from x0 (n, 2), and the per-pixel terms
-    the Jacobian reuses (_jacobian): the two edges' terms, B, contrast and edge width.
-
-    B = Phi(p1) Phi(q2) + Phi(q1) Phi(p2), p_k = (d_k - delta) / sigma, q_k = (-d_k - delta) / sigma:
-    the indicator of one pair of opposite quadrants, each shrunk by delta along both edge normals
-    (delta = 0: B = (1 - E1 E2) / 2 with E_k = erf(d_k / (sqrt 2 sigma))); I = m + g.o + a B."""
-    terms = _edges(p, ox, oy, x0)
-    return _linear(p, terms), terms
-
-
-def _edges(p, ox, oy, x0):
-    """The terms of _values that depend on the geometry only (corner, lines, edge width, bloom),
-    with the contrast of p."""
-    cx, cy = p[:, 0:1] - x0[:, 0:1], p[:, 1:2] - x0[:, 1:2]
-    rx, ry = ox - cx, oy - cy
-    sig, dl = p[:, 6:7], p[:, 11:12]
-    parts = []
-    for phi, kap in ((p[:, 2:3], p[:, 3:4]), (p[:, 4:5], p[:, 5:6])):
-        cs, sn = np.cos(phi), np.sin(phi)
-        # in place, the arithmetic of: a = n . r, b = t . r, rr = a^2 + b^2, d = a + kappa / 2 rr (0 on
-        # the circle through c with normal n and curvature kappa), p = (d - delta) / sigma, q = (-d - delta) / sigma
-        a_, tmp = cs * rx, sn * ry
-        a_ += tmp
-        b_ = -sn * rx
-        np.multiply(cs, ry, out=tmp)
-        b_ += tmp
-        rr = a_ * a_
-        np.multiply(b_, b_, out=tmp)
-        rr += tmp
-        d = np.multiply(0.5 * kap, rr, out=tmp)
-        d += a_
-        pp = np.subtract(d, dl, out=a_)
-        pp /= sig
-        qq = np.negative(d, out=d)
-        qq -= dl
-        qq /= sig
-        for x in (pp, qq):                       # saturated beyond SATURATE edge widths (see there)
-            np.clip(x, -SATURATE, SATURATE, out=x)
-        parts.append((cs, sn, b_, rr, kap, pp, qq, ndtr(pp), ndtr(qq)))
-    (*_u1, P1, Q1), (*_u2, P2, Q2) = parts
-    B = P1 * Q2 + Q1 * P2
-    return rx, ry, parts, B, p[:, 10:11], sig, ox, oy
-
-
-def _linear(p, terms):
-    """Model values (n, M) from the geometric terms of _edges and the linear parameters (m, g, a) of p."""
-    B, ox, oy = terms[3], terms[6], terms[7]
-    return p[:, 7:8] + p[:, 8:9] * ox + p[:, 9:10] * oy + p[:, 10:11] * B
-
-
-def _jacobian(terms, w=None):
-    """(n, P, M) Jacobian of the model from the terms of _values (one contiguous row of pixels per
-    parameter), each pixel's column multiplied by its weight w (n, M) where given (the fit's 0/1
-    window mask: the rows are then those of the weighted problem)."""
-    rx, ry, parts, B, amp, sig, ox, oy = terms
-    (cs1, sn1, b1, rr1, k1, p1, q1, P1, Q1), (cs2, sn2, b2, rr2, k2, p2, q2, P2, Q2) = parts
-    # Gaussian densities, with amp / sigma and the weight folded in once: every geometric row has them
-    # (written in place, into the rows of J where they end: the arithmetic of the plain expressions)
-    scale = (amp / sig) * _INV_SQRT2PI
-    if w is not None:
-        scale = scale * w
-    dens = []
-    for x in (p1, q1, p2, q2):
-        g = x * x
-        g *= -0.5
-        np.exp(g, out=g)
-        g *= scale
-        dens.append(g)
-    g1p, g1q, g2p, g2q = dens
-    n, m = B.shape
-    J = np.empty((n, P, m))
-    t1, t2, t3, t4 = g1p * Q2, P1 * g2q, g1q * P2, Q1 * g2p
-    w1 = t1 - t3                                 # dI/dd_1 (x weight)
-    w2 = t4 - t2                                 # dI/dd_2
-    for row, r, c1, c2 in ((0, rx, cs1, cs2), (1, ry, sn1, sn2)):   # dd/dc = -(n + kappa r)
-        u, v = k1 * r, k2 * r
-        u += c1
-        u *= w1
-        v += c2
-        v *= w2
-        np.add(u, v, out=J[:, row])
-        np.negative(J[:, row], out=J[:, row])
-    np.multiply(w1, b1, out=J[:, 2])             # dd/dphi = t . r (|r| does not turn)
-    np.multiply(w1, 0.5 * rr1, out=J[:, 3])
-    np.multiply(w2, b2, out=J[:, 4])
-    np.multiply(w2, 0.5 * rr2, out=J[:, 5])
-    u = g1p * p1
-    u *= Q2
-    u += t2 * q2
-    v = g1q * q1
-    v *= P2
-    u += v
-    u += t4 * p2
-    np.negative(u, out=J[:, 6])                  # -(g1p p1 Q2 + P1 g2q q2 + g1q q1 P2 + Q1 g2p p2)
-    t1 += t2
-    t1 += t3
-    t1 += t4
-    np.negative(t1, out=J[:, 11])                # -(g1p Q2 + P1 g2q + g1q P2 + Q1 g2p)
-    if w is None:
-        J[:, 7] = 1.0
-        J[:, 8], J[:, 9], J[:, 10] = ox, oy, B
-    else:
-        J[:, 7] = w
-        np.multiply(ox, w, out=J[:, 8])
-        np.multiply(oy, w, out=J[:, 9])
-        np.multiply(B, w, out=J[:, 10])
-    return J
-
-
-def _model(p, ox, oy, x0, with_jac, w=None):
-    """Model values (n, M) and, with_jac, the Jacobian (n, P, M) of _jacobian (weighted by w where given)."""
-    f, terms = _values(p, ox, oy, x0)
-    return f, (_jacobian(terms, w) if with_jac else None)
 
 
 def _patches(img, c0, e_i, e_j, radius, ws, valid=None):
@@ -392,12 +268,12 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
     p[:, 6] = 0.7
     # linear parameters (m, g, a) by least squares for the starting geometry (rows 1, ox, oy, B: the
     # weighted Jacobian's rows of m, g, a), then the model and its Jacobian there (the same edges)
-    terms = _edges(p, ox, oy, x0)
+    terms = edge_terms(p, ox, oy, x0)
     L = np.stack([w, ox * w, oy * w, terms[3] * w], 1)
     p[:, 7:11] = np.linalg.solve(_gram(L, L) + 1e-9 * np.eye(4), L @ vals[..., None])[..., 0]
     lam = np.full(n, 1e-3)
     terms = terms[:4] + (p[:, 10:11],) + terms[5:]
-    f, J = _linear(p, terms), _jacobian(terms, w)
+    f, J = linear_values(p, terms), jacobian(terms, w)
     r = (vals - f) * w
     cost = (r ** 2).sum(1)
     H, gr = _gram(J, J), (J @ r[..., None])[..., 0]
@@ -419,7 +295,7 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
         pn = p[ai] + step
         pn[:, 6] = np.abs(pn[:, 6])
         oxa, oya, x0a, wa, va = sub(ox), sub(oy), sub(x0), sub(w), sub(vals)
-        fn, terms = _values(pn, oxa, oya, x0a)
+        fn, terms = model_values(pn, oxa, oya, x0a)
         rn = (va - fn) * wa
         cn = (rn ** 2).sum(1)
         better = cn < cost[ai]
@@ -428,7 +304,7 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
         rel = (cost[ai] - cn) <= 1e-10 * np.maximum(cost[ai], 1e-30)
         if len(acc):
             # the Jacobian of every trial (a rejected one is rare: cheaper than gathering the accepted terms)
-            Jn = _jacobian(terms, wa)
+            Jn = jacobian(terms, wa)
             Hn, gn = _gram(Jn, Jn), (Jn @ rn[..., None])[..., 0]
             p[acc], r[acc], H[acc], gr[acc] = pn[better], rn[better], Hn[better], gn[better]
             last = better & (small | rel)        # converged at this step: its Jacobian is the final one
@@ -442,7 +318,7 @@ def _fit(img, c0, e_i, e_j, k_i, k_j, radius, ws, valid):
         done[ai[(better & (small | rel)) | (lam[ai] > 1e8)]] = True
     redo = np.nonzero(~final)[0]                 # stopped by the step limit or damping: the Jacobian again
     if len(redo):
-        J[redo] = _jacobian(_edges(p[redo], ox[redo], oy[redo], x0[redo]), w[redo])
+        J[redo] = jacobian(edge_terms(p[redo], ox[redo], oy[redo], x0[redo]), w[redo])
     # covariance of the corner: the sandwich H^-1 (sum r^2 J^T J) H^-1 with each pixel's own squared
     # residual, since the noise sits on the edge pixels (inside a square a render is exact) and a
     # single residual variance over the window would understate it where the information comes from;
