@@ -21,11 +21,13 @@ cv2.findChessboardCornersSB(EXHAUSTIVE | ACCURACY) alone on the same 8-bit image
 SB finds (the issue's target: at most 1.5; summed seconds over those images, and the range of the
 per-image ratios), the same ratios in CPU seconds of this process (steadier than wall time on a
 loaded machine; SB's threads count; a search run in another process, blind.ISOLATE, would not), and
-how many boards each found. Image reading is not timed. Prints a markdown table and writes it with a JSON copy to DIR.
+how many boards each found, and the machine's load average while the size ran (ratios on a loaded
+machine drift: compare runs at a like load, or the CPU ratios). Image reading is not timed. Prints a markdown table and writes it with a JSON copy to DIR.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -147,6 +149,7 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
 
     ds = load_dataset(render_dataset(None, load_scene(bench_scene(size, poses)), out_dir / f"data_{size}",
                                      progress=False))
+    load0 = os.getloadavg()[0]
     board = D.scene_board(ds.scene)
     ours, sb, cpu_ours, cpu_sb, found_ours, found_sb, sb_ok = [], [], [], [], 0, 0, []
     for i, path in enumerate(ds.image_paths):
@@ -165,6 +168,7 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
         print(f"bench-detect {size}px [{i + 1}/{len(ds.image_paths)}]: ours {t_ours:.2f} s ({res.detector if res.ok else 'no board: ' + res.reason}), "
               f"SB alone {t_sb:.2f} s ({'found' if ok_sb else 'not found'})", file=sys.stderr, flush=True)
     n = len(ds.image_paths)
+    load = os.getloadavg()[0]                     # the machine's load (1 min) after the size: timings drift with it
     on_sb = [(o, b) for o, b, k in zip(ours, sb, sb_ok) if k]      # the issue's target: images SB finds
     cpu_on_sb = [(o, b) for o, b, k in zip(cpu_ours, cpu_sb, sb_ok) if k]
     per_image = [o / b for o, b in on_sb]
@@ -172,20 +176,22 @@ def bench_size(size: int, poses: int, reps: int, out_dir: Path) -> dict:
             "ratio": statistics.mean(ours) / statistics.mean(sb), "found_ours": found_ours, "found_sb": found_sb,
             "ratio_sb_found": (sum(o for o, _ in on_sb) / sum(b for _, b in on_sb)) if on_sb else float("nan"),
             "ratio_sb_found_range": [min(per_image), max(per_image)] if per_image else None,
-            "cpu_ratio": sum(cpu_ours) / sum(cpu_sb),
+            "cpu_ratio": sum(cpu_ours) / sum(cpu_sb), "load_1min": load, "load_start_1min": load0,
             "cpu_ratio_sb_found": (sum(o for o, _ in cpu_on_sb) / sum(b for _, b in cpu_on_sb)) if cpu_on_sb else float("nan")}
 
 
 def table(rows) -> str:
     lines = ["| image | images | blind detect (s/img) | findChessboardCornersSB alone (s/img) | ratio | ratio on images SB "
-             "finds (target <= 1.5): all, per image | CPU ratio: all, on images SB finds | boards found: ours / SB |",
-             "|---|---|---|---|---|---|---|---|"]
+             "finds (target <= 1.5): all, per image | CPU ratio: all, on images SB finds | boards found: ours / SB "
+             "| load (1 min, start - end) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rng = r["ratio_sb_found_range"]
         span = f"{rng[0]:.2f}-{rng[1]:.2f}" if rng else "-"
         cpu = f"{r['cpu_ratio']:.2f}, {r['cpu_ratio_sb_found']:.2f}"
         lines.append(f"| {r['size']} px | {r['images']} | {r['ours_s']:.2f} | {r['sb_s']:.2f} | {r['ratio']:.2f} | "
-                     f"{r['ratio_sb_found']:.2f}, {span} | {cpu} | {r['found_ours']} / {r['found_sb']} |")
+                     f"{r['ratio_sb_found']:.2f}, {span} | {cpu} | {r['found_ours']} / {r['found_sb']} | "
+                     f"{r['load_start_1min']:.1f} - {r['load_1min']:.1f} |")
     return "\n".join(lines)
 
 

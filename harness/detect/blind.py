@@ -16,7 +16,7 @@ from scenes.board import Board
 from .charuco import detect_charuco, is_charuco
 from .finders import FINDERS, search_fresh
 from .grid import check_rows, grid_handedness, place_missing
-from .images import ImageError, to_uint8
+from .images import ImageError, grey_levels, to_uint8
 from .orient import HANDEDNESS, orient_grid
 from .refine import EDGE_SCORE, SIGMA_OUTLIER, is_x_junction, refine_grid, repair_edge_points, uncertain
 from .region import outside_image
@@ -65,11 +65,12 @@ def detect_blind(img: np.ndarray, board: Board, valid=None) -> ImageResult:
     if is_charuco(board):                  # corners with their own ids: harness.detect.charuco
         return detect_charuco(img, board, valid)
     nx, ny = board.inner
-    grid, name = find_grid(to_uint8(img), board, valid=valid)
+    levels = grey_levels(img)
+    grid, name = find_grid(to_uint8(img, levels), board, valid=valid)
     if grid is None:
         return empty_result(board, f"no board of {nx} x {ny} inner corners found (tried {name})")
     try:
-        grid, note = orient_grid(img, place_missing(grid), board)
+        grid, note = orient_grid(img, place_missing(grid), board, levels)
         absent = outside_image(grid, img.shape, valid)
         check_span(absent, board)
         check_rows(grid)

@@ -107,9 +107,20 @@ def read_image(path, channel=None) -> np.ndarray:
     return img
 
 
-def to_uint8(img: np.ndarray) -> np.ndarray:
-    """8-bit copy for the OpenCV board finders, stretched between robust dark and bright levels."""
-    lo, hi = np.percentile(img, [0.5, 99.5])
+def grey_levels(img: np.ndarray) -> np.ndarray:
+    """The image's robust dark and bright levels: its 0.5 and 99.5 percentiles (to_uint8's stretch,
+    orient's contrast scale)."""
+    return np.percentile(img, [0.5, 99.5])
+
+
+def to_uint8(img: np.ndarray, levels=None) -> np.ndarray:
+    """8-bit copy for the OpenCV board finders, stretched between robust dark and bright levels
+    (grey_levels, or the levels given: the same, computed once)."""
+    lo, hi = grey_levels(img) if levels is None else levels
     if hi - lo < 1e-6:
         hi = lo + 1e-6
-    return np.clip((img - lo) * (255.0 / (hi - lo)) + 0.5, 0, 255).astype(np.uint8)
+    x = img - lo                      # in place: (img - lo) * (255 / (hi - lo)) + 0.5, clipped to [0, 255]
+    x *= 255.0 / (hi - lo)
+    x += 0.5
+    np.clip(x, 0, 255, out=x)
+    return x.astype(np.uint8)

@@ -24,7 +24,7 @@ from scipy import ndimage
 from scenes.board import Board
 
 from .grid import extend_grid, grid_handedness
-from .images import ImageError
+from .images import ImageError, grey_levels
 from .refine import refine_corners, window_sizes, x_junction_score
 
 HANDEDNESS = 1.0            # sign of cross(dP/di, dP/dj) in (u, v): board +z away from the camera
@@ -37,14 +37,15 @@ def half_turn_symmetric(board) -> bool:
     return sum(board.inner) % 2 == 0
 
 
-def orient_grid(img: np.ndarray, grid: np.ndarray, board: Board):
-    """Give a found (ny, nx, 2) grid the board's ids. Returns (grid, note); ImageError if it cannot."""
+def orient_grid(img: np.ndarray, grid: np.ndarray, board: Board, grey=None):
+    """Give a found (ny, nx, 2) grid the board's ids. Returns (grid, note); ImageError if it cannot.
+    grey: the image's images.grey_levels where the caller has them (else computed here)."""
     hand = grid_handedness(grid)
     if not (np.all(hand == hand.flat[0]) and hand.flat[0] != 0):
         raise ImageError("grid folds over itself (cells of both handedness): ambiguous detection")
     if hand.flat[0] != HANDEDNESS:
         grid = grid[:, ::-1]                      # mirror i: now the frame has the board's handedness
-    agree, contrast = parity_vote(img, grid)
+    agree, contrast = parity_vote(img, grid, grey)
     if contrast < MIN_COLOUR_CONTRAST:
         raise ImageError(f"cannot tell the squares' colours apart (local contrast {contrast:.2f} of range)")
     if 1 - PARITY_AGREEMENT < agree < PARITY_AGREEMENT:
@@ -63,15 +64,16 @@ def orient_grid(img: np.ndarray, grid: np.ndarray, board: Board):
     return np.ascontiguousarray(grid), note
 
 
-def parity_vote(img, grid):
+def parity_vote(img, grid, grey=None):
     """Fraction of the squares between detected corners whose colour fits the board's parity (square
     (a, b) black iff a + b even), judged against its neighbours so that shading does not matter;
-    and their median local contrast as a fraction of the image's range."""
+    and their median local contrast as a fraction of the image's range (between its grey_levels)."""
     levels = square_levels(img, grid)                 # (ny-1, nx-1): square (a, b) = (i+1, j+1) at [j, i]
     b, a = np.mgrid[1:levels.shape[0] + 1, 1:levels.shape[1] + 1]
     expect_dark = (a + b) % 2 == 0
     d = levels - _neighbour_mean(levels)
-    rng = float(np.percentile(img, 99.5) - np.percentile(img, 0.5)) or 1e-6
+    lo, hi = grey_levels(img) if grey is None else grey
+    rng = float(hi - lo) or 1e-6
     return float(np.mean((d < 0) == expect_dark)), float(np.median(np.abs(d)) / rng)
 
 
