@@ -1,8 +1,16 @@
 import os
 from pathlib import Path
 
-import numpy as np
-import pytest
+# Under pytest-xdist both cores are already busy with one test each, so numpy's OpenBLAS runs on one
+# thread in each worker (and in the processes they start) instead of two threads per worker waiting on
+# each other for a core: measured on tests/test_calib.py's noise trials, 13.6 -> 12.2 CPU-s (two runs
+# each, alternated); no effect on detection or rendering. Set before numpy is imported; an explicit
+# value is left as it is.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HHCAL_SHARED", ROOT.parent / "shared"))
