@@ -303,11 +303,10 @@ def test_charuco_corners_never_mislabelled(charuco_suite):
     assert tab["wrong_ids"].sum() == 0, _table_text(tab)
 
 
-@pytest.mark.xfail(strict=True, reason="measured with the ChArUco detector of edb8ff9 (lattice starts, 2x marker "
-                   "pass, grid growth) on CHARUCO_SEEDS: 46 of the 69 visible corners found to 125 deg (0.67; 0.64 "
-                   "before them; whole boards 23 of 30, boards cut by the rim 23 of 39), 0 wrong ids")
 def test_charuco_corners_found_to_125_deg(charuco_suite):
-    """ChArUco boards: >= 80% of the visible corners (boards whole or cut by the rim) found to 125 deg."""
+    """ChArUco boards: >= 80% of the visible corners (boards whole or cut by the rim) found to 125 deg.
+    (A strict xfail before charuco_starts' marker-free fits: 46 of 69, 0.67, whole boards 23 of 30, cut
+    by the rim 23 of 39; with them 60 of 69, 0.87, whole 26 of 30, cut 34 of 39; 0 wrong ids.)"""
     tab, _ = charuco_suite
     c = DR.checks(tab)
     assert c["charuco_rate_ok"], f"{c}{_table_text(tab)}"

@@ -418,7 +418,7 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     miss = np.nonzero(have & ~fitted)[0]        # last: a lattice of starts around both (charuco_starts)
     if len(miss):
         fit, sig, ok, lk = search_x_junction(img, np.stack([uv[miss], mean[miss]], 1), board.margin * e[miss, 0],
-                                         board.margin * e[miss, 1], k_i[miss], k_j[miss], valid)
+                                         board.margin * e[miss, 1], k_i[miss], k_j[miss], valid, board.margin)
         near = np.linalg.norm(fit - mean[miss], axis=-1) <= half[miss]
         strayed[miss[ok & ~near]] = True
         good = ok & near

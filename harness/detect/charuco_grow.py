@@ -7,8 +7,9 @@ predicted from them along the board's lines (the mean of the midpoints between t
 neighbours on a line, else of the quadratic extrapolations from three in a row, else of the
 parallelograms of three around it, else of the linear extrapolations from two), and taken when:
 
-1. the edge model, started from a lattice around the prediction (charuco_starts.search_x_junction),
-   finds one X junction, point-symmetric at the clean cell's scale, there;
+1. the edge model (charuco_starts.search_x_junction: in the marker-free window from the prediction
+   and from the best X of the board's lines near it, then in the clean cell from a lattice around
+   it) finds one X junction, point-symmetric at the clean cell's scale, there;
 2. it lies within GATE squares of the prediction along each board axis (the local axes from the
    accepted neighbours): the next corner of the same line is a square away, and it has the other
    colour order. Where a decoded marker whose id no neighbouring marker confirmed (charuco rule 2)
@@ -118,7 +119,7 @@ def grow(img, board, uv, sigma, look, valid=None, hint=None):
         pred_i = pred[idx]
         e_i, e_j, k_i, k_j = e_i[new], e_j[new], k_i[new], k_j[new]
         last[idx] = pred_i
-        fit, sig, ok, lk = search_x_junction(img, centre[:, None], m * e_i, m * e_j, k_i, k_j, valid)
+        fit, sig, ok, lk = search_x_junction(img, centre[:, None], m * e_i, m * e_j, k_i, k_j, valid, m)
         A = np.stack([e_i, e_j], -1)                           # (k, 2, 2) px per square
         off = np.full((len(idx), 2), np.inf)
         good_A = np.abs(np.linalg.det(A)) > 1e-9
