@@ -20,22 +20,35 @@ class Groups:
         self.group = np.asarray(group_of_row, dtype=np.int64)
         self.K = int(n_groups)
         self.n = self.group.size
+        self._layout = {}           # a -> (column of each entry, row pointers): the same for every A
+
+    def _structure(self, a):
+        if a not in self._layout:
+            cols = (self.group[:, None] * a + np.arange(a)).ravel()
+            self._layout[a] = (cols, np.arange(0, self.n * a + 1, a))
+        return self._layout[a]
 
     def spread(self, A) -> sp.csr_matrix:
         """(n, K*a) sparse: row i holds A[i] in its group's a columns."""
         A = np.asarray(A, dtype=np.float64)
-        a = A.shape[1]
-        cols = (self.group[:, None] * a + np.arange(a)).ravel()
-        return sp.csr_matrix((A.ravel(), cols, np.arange(0, self.n * a + 1, a)), shape=(self.n, self.K * a))
+        cols, ptr = self._structure(A.shape[1])
+        return sp.csr_matrix((A.ravel(), cols, ptr), shape=(self.n, self.K * A.shape[1]))
+
+    def spread_t(self, A) -> sp.csc_matrix:
+        """spread(A).T, built as such (the same arrays read column-wise; S^T @ B is the same
+        product, summed in the same order, without a transpose object per product)."""
+        A = np.asarray(A, dtype=np.float64)
+        cols, ptr = self._structure(A.shape[1])
+        return sp.csc_matrix((A.ravel(), cols, ptr), shape=(self.K * A.shape[1], self.n))
 
     def gram(self, A, B=None) -> np.ndarray:
         """(K, a, b): sum over each group's rows of A[i]^T B[i] (B = A when not given)."""
         A = np.asarray(A, dtype=np.float64)
         B = A if B is None else np.asarray(B, dtype=np.float64)
-        out = self.spread(A).T @ B                       # (K*a, b)
+        out = self.spread_t(A) @ B                       # (K*a, b)
         return np.asarray(out).reshape(self.K, A.shape[1], B.shape[1])
 
     def total(self, v) -> np.ndarray:
         """(K, ...) sum of v's rows over each group."""
         v = np.asarray(v, dtype=np.float64)
-        return np.asarray(self.spread(np.ones((self.n, 1))).T @ v.reshape(self.n, -1)).reshape((self.K,) + v.shape[1:])
+        return np.asarray(self.spread_t(np.ones((self.n, 1))) @ v.reshape(self.n, -1)).reshape((self.K,) + v.shape[1:])

@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from .blocks import Groups
 from .geometry import transform
 from .solver import ArrowJacobian
 from common.rotations import rodrigues_to_matrix
@@ -69,6 +70,7 @@ class BundleProblem:
         self.K = obs.n_views
         n = obs.view.size
         self._row_view = np.repeat(obs.view, 2)
+        self._groups = Groups(self._row_view, self.K)      # the Jacobian's block structure, every evaluation
         self.shape = (2 * n, self.P + 6 * self.K)
 
     def make(self, intr):
@@ -122,5 +124,5 @@ class BundleProblem:
             dq_dt = np.concatenate([dq_dt, self.extra(intr[:self.P - self.nb], P)], axis=2)
         if self.nb:
             dq_dt = np.concatenate([dq_dt, self._board_columns(rv, dq_dp)], axis=2)
-        J = ArrowJacobian(dq_dt.reshape(-1, self.P), dq_dpose.reshape(-1, 6), self._row_view, self.K)
+        J = ArrowJacobian(dq_dt.reshape(-1, self.P), dq_dpose.reshape(-1, 6), self._row_view, self.K, self._groups)
         return r, J

@@ -73,6 +73,7 @@ class ArrowJacobian:
     Jb: np.ndarray
     block_of_row: np.ndarray
     n_blocks: int
+    groups: Groups | None = None        # Groups(block_of_row, n_blocks), kept by the caller across evaluations
 
     @property
     def shape(self):
@@ -93,14 +94,15 @@ class ArrowJacobian:
         The block rows spread block-diagonally into one sparse matrix S (calib.blocks), so
         Agp = (S^T W Jg)^T, App = S^T W Jb and the blocks' gradient S^T W r are three sparse
         products: no (m, G, b) array of outer products."""
-        S = Groups(self.block_of_row, self.n_blocks).spread(self.Jb)
+        groups = self.groups if self.groups is not None else Groups(self.block_of_row, self.n_blocks)
+        St = groups.spread_t(self.Jb)
         wJg = self.Jg * w[:, None]
         b = self.Jb.shape[1]
         wr = w * r
         Agg = wJg.T @ self.Jg
-        Agp = np.asarray(S.T @ wJg).T
-        App = np.asarray(S.T @ (self.Jb * w[:, None])).reshape(self.n_blocks, b, b)
-        g = np.concatenate([self.Jg.T @ wr, S.T @ wr])
+        Agp = np.asarray(St @ wJg).T
+        App = np.asarray(St @ (self.Jb * w[:, None])).reshape(self.n_blocks, b, b)
+        g = np.concatenate([self.Jg.T @ wr, St @ wr])
         return Agg, np.ascontiguousarray(Agp), App, g
 
 

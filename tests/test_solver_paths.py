@@ -178,3 +178,32 @@ def test_zenith_bisection_stopped_when_frozen_equals_sixty_halvings(seed):
         assert m._bisect_zenith(rho[k - 1], rho[k], zmax) == _plain_bisection(m, rho[k - 1], rho[k], zmax) == m.rho_max
         checked += 1
     assert checked >= 3
+
+
+def test_arrow_normal_equations_with_kept_groups_equal_the_dense_product():
+    """J^T W J and J^T W r of the arrowhead Jacobian (block structure kept across evaluations, the
+    problem's way) against the dense product of its CSR form, on random blocks and weights."""
+    from calib.blocks import Groups
+    from calib.solver import ArrowJacobian
+
+    rng = np.random.default_rng(5)
+    K, G, b = 7, 5, 6
+    rows = np.sort(rng.integers(0, K, 300))
+    rows[:K] = np.arange(K)
+    rows.sort()
+    Jg, Jb, w, r = rng.normal(size=(rows.size, G)), rng.normal(size=(rows.size, b)), rng.uniform(0.2, 1, rows.size), \
+        rng.normal(size=rows.size)
+    groups = Groups(rows, K)
+    J = ArrowJacobian(Jg, Jb, rows, K, groups)
+    for _ in range(2):                                   # the kept structure serves a second evaluation too
+        Agg, Agp, App, g = J.normal(w, r)
+        D = J.tocsr().toarray()
+        A = D.T @ (D * w[:, None])
+        np.testing.assert_allclose(Agg, A[:G, :G], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(Agp, A[:G, G:], rtol=1e-12, atol=1e-12)
+        for k in range(K):
+            s = slice(G + k * b, G + (k + 1) * b)
+            np.testing.assert_allclose(App[k], A[s, s], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(g, D.T @ (w * r), rtol=1e-12, atol=1e-12)
+        J = ArrowJacobian(Jg * 2.0, Jb - 1.0, rows, K, groups)
+        Jg, Jb = Jg * 2.0, Jb - 1.0
