@@ -10,6 +10,7 @@ import lens_models as lm
 from calib import init_central as ic
 from calib.problem import observations_from_table
 from calib.synthetic import synthetic_set
+from lens_models.chief_ray_table import ChiefTable
 from lens_models.examples import raytable_from
 
 
@@ -155,7 +156,7 @@ def _plain_bisection(model, a, b, zmax):
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_zenith_bisection_stopped_when_frozen_equals_sixty_halvings(seed):
-    """rho_max of random ocam / AME / axial / raytable lenses: the bisection that stops once frozen,
+    """rho_max of random ocam / AME / axial / raytable / chief-ray-table lenses: the bisection that stops once frozen,
     on scalars, returns exactly the plain 60 halvings' last lower bound on 0-d arrays."""
     rng = np.random.default_rng(seed)
     base = lm.resolve(f"pancam_like@{rng.uniform(0.2, 1.0):.3f}")
@@ -167,6 +168,10 @@ def test_zenith_bisection_stopped_when_frozen_equals_sixty_halvings(seed):
               lm.AxialModel(base.image_size, base.center, base.affine, base.poly, [rng.uniform(-1e-6, 1e-6) * 512 / w],
                             float(rng.uniform(100, 125)), check=False)]
     lenses.append(raytable_from(lenses[1], wobble_deg=float(rng.uniform(0, 0.5))))     # a truth lens (sin, cos)
+    rho_t = np.linspace(0.0, 0.45 * w, 64)                  # a traced lens's chief-ray table (splines)
+    zen_t = np.radians(130.0) * np.sin(0.5 * np.pi * rho_t / rho_t[-1]) * rng.uniform(0.98, 1.02)
+    lenses.append(ChiefTable(base.image_size, base.center, float(rng.uniform(100, 120)), rho_t, zen_t,
+                             rng.uniform(-5, 5) * (rho_t / rho_t[-1]) ** 2, check=False))
     checked = 0
     for m in lenses:
         zmax = np.radians(m.max_zenith_deg)
@@ -177,7 +182,7 @@ def test_zenith_bisection_stopped_when_frozen_equals_sixty_halvings(seed):
             continue
         assert m._bisect_zenith(rho[k - 1], rho[k], zmax) == _plain_bisection(m, rho[k - 1], rho[k], zmax) == m.rho_max
         checked += 1
-    assert checked >= 3
+    assert checked >= 4
 
 
 def test_arrow_normal_equations_with_kept_groups_equal_the_dense_product():
