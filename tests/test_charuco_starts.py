@@ -19,7 +19,7 @@ def boards():
     out = []
     for seed in SEEDS:
         rng = np.random.default_rng(seed)
-        board, img, truth, _ = _warped_charuco(rng)
+        board, img, truth = _warped_charuco(rng)[:3]
         out.append((rng, board, img, truth, corner_axes(truth.reshape(board.inner[1], board.inner[0], 2))))
     return out
 
