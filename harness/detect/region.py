@@ -107,10 +107,10 @@ def measure_valid(img: np.ndarray):
     outside = touches[labels]
     if outside.mean() < MIN_OUTSIDE:
         return None
-    n, inside = cv2.connectedComponents((~outside).view(np.uint8), connectivity=4)
+    n, inside, stats, _ = cv2.connectedComponentsWithStats((~outside).view(np.uint8), connectivity=4)
     if n < 2:
         return None
-    largest = 1 + int(np.argmax(np.bincount(inside.ravel(), minlength=n)[1:]))   # the areas: cheaper than WithStats
+    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     # erosion by the 3 x 3 square; outside the image counts as valid (OpenCV's default border)
     return cv2.erode((inside == largest).view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
 
