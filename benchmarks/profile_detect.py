@@ -47,7 +47,9 @@ class Timer:
         self.seconds, self._stack, self._saved = defaultdict(float), [], []
 
     def wrap(self, module, name, label):
-        fn = getattr(module, name)
+        fn = getattr(module, name, None)
+        if fn is None:                       # a stage an older tree does not have (profiling a `git worktree` of it)
+            return
         self._saved.append((module, name, fn))
 
         def timed(*args, **kw):
