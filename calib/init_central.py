@@ -29,6 +29,7 @@ well; the candidate with the smaller linear error wins.
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -179,6 +180,7 @@ class _Candidate:
 _BATCH_ROWS = 16384      # candidates x corners per batch: larger batches leave the cache (slower per candidate)
 _MEMO_SETS = 2           # corner sets whose per-centre extrinsics and signs are kept (_extrinsics_memo)
 _MEMO: OrderedDict = OrderedDict()
+_MEMO_LOCK = threading.Lock()
 
 
 def _extrinsics_memo(view, Xb, uv, K) -> dict:
@@ -195,10 +197,11 @@ def _extrinsics_memo(view, Xb, uv, K) -> dict:
         h.update(a.tobytes())
     h.update(str(int(K)).encode())
     key = h.digest()
-    memo = _MEMO.pop(key, None)
-    _MEMO[key] = memo = {} if memo is None else memo
-    while len(_MEMO) > _MEMO_SETS:
-        _MEMO.popitem(last=False)
+    with _MEMO_LOCK:                # calibrations may run in threads (dask workers)
+        memo = _MEMO.pop(key, None)
+        _MEMO[key] = memo = {} if memo is None else memo
+        while len(_MEMO) > _MEMO_SETS:
+            _MEMO.popitem(last=False)
     return memo
 
 
