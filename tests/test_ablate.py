@@ -382,32 +382,33 @@ def test_pipeline_shift_zero_matches_central_and_central_error_grows(shift_sweep
     assert "exceeds the noise 0.1 px (corner noise) at shift scale" in (tmp / "out" / "report.md").read_text()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="class")
 def dask_cluster():
-    """One Dask LocalCluster (2 worker processes) for this file's Dask checks: each sweep is its own
+    """One Dask LocalCluster (2 worker processes) for the Dask checks of TestDask: each sweep is its own
     client of the scheduler, as sweeps sent to a running cluster are, so a cluster per test would only
-    add its start (about 5 CPU-s: two processes importing distributed and the cell's modules)."""
+    add its start (about 5 CPU-s: two processes importing distributed and the cell's modules). Class
+    scope: closed as soon as the last of them ends (an idle cluster's workers keep polling)."""
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
         yield cl
 
 
-def test_dask_local_cluster_matches_local_pool(shift_sweep, dask_cluster, tmp_path):
-    sw, tmp, _ = shift_sweep
-    d = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, quiet=True)
-    assert d["done"] == 4 and not d["failed"]
-    assert (tmp_path / "dask" / "results.csv").read_bytes() == (tmp / "out" / "results.csv").read_bytes()
+class TestDask:
+    def test_dask_local_cluster_matches_local_pool(self, shift_sweep, dask_cluster, tmp_path):
+        sw, tmp, _ = shift_sweep
+        d = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, quiet=True)
+        assert d["done"] == 4 and not d["failed"]
+        assert (tmp_path / "dask" / "results.csv").read_bytes() == (tmp / "out" / "results.csv").read_bytes()
 
-
-def test_dask_path_runs_toy_cells_like_the_pool(dask_cluster, tmp_path):
-    sw = parse(TOY)
-    run_sweep(sw, tmp_path / "pool", workers=2, cell_fn=toy_cell, quiet=True, report=False)
-    part = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, cell_fn=toy_cell,
-                     max_cells=4, quiet=True, report=False)
-    rest = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, cell_fn=toy_cell,
-                     quiet=True, report=False)
-    assert part["ran"] == 4 and rest["ran"] == 8 and not rest["failed"]
-    assert (tmp_path / "pool" / "results.csv").read_bytes() == (tmp_path / "dask" / "results.csv").read_bytes()
+    def test_dask_path_runs_toy_cells_like_the_pool(self, dask_cluster, tmp_path):
+        sw = parse(TOY)
+        run_sweep(sw, tmp_path / "pool", workers=2, cell_fn=toy_cell, quiet=True, report=False)
+        part = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, cell_fn=toy_cell,
+                         max_cells=4, quiet=True, report=False)
+        rest = run_sweep(sw, tmp_path / "dask", scheduler=dask_cluster.scheduler_address, cell_fn=toy_cell,
+                         quiet=True, report=False)
+        assert part["ran"] == 4 and rest["ran"] == 8 and not rest["failed"]
+        assert (tmp_path / "pool" / "results.csv").read_bytes() == (tmp_path / "dask" / "results.csv").read_bytes()
 
 
 # --- studies with few views (issue 14 part 3) ----------------------------------------------------
