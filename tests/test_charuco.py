@@ -318,12 +318,12 @@ def test_grid_growth_refuses_a_block_labelled_one_column_off():
 
 # --- the last fit along the board's lines, marker pixels left out (harness.detect.charuco_refine) ---
 
-def _warped_charuco(rng):
+def _warped_charuco_with_map(rng):
     """A random ChArUco board drawn like a 16-spp render (box pixels, a jittered 4 x 4 sampler: the
     noise sits on the edges) through a random affine map (rotation, shear, aspect; squares of 16-34
     px, so the clean cell is 2-7 px) and a radial warp (up to 15% at the image's size: the lines
     curve). Returns (board, image, true corners (n, 2), board coordinates in mm of every sub-sample
-    (2, H, W, 16))."""
+    (2, H, W, 16), the map of board points (k, 2) mm to px)."""
     board = CharucoBoard((int(rng.integers(6, 10)), int(rng.integers(5, 8))), 100.0, dictionary="DICT_4X4_50",
                          marker_ratio=float(rng.choice([0.6, 0.7, 0.75])))
     th, sh, asp = rng.uniform(0, np.pi), rng.uniform(-0.2, 0.2), rng.uniform(0.8, 1.2)
@@ -345,12 +345,19 @@ def _warped_charuco(rng):
     xy = np.linalg.solve(A, np.stack([(c0[0] + (U - c0[0]) * (1 + beta * r2)).ravel() - t[0],
                                       (c0[1] + (V - c0[1]) * (1 + beta * r2)).ravel() - t[1]]))
     img = np.nan_to_num(board.radiance_at(xy[0], xy[1]), nan=0.5).reshape(h, w, ss * ss).mean(-1)
-    q = board.corners_board()[:, :2] @ A.T + t - c0                  # the truth: the radial warp inverted
-    rho = np.linalg.norm(q, axis=1)
-    r = rho.copy()
-    for _ in range(30):
-        r -= (r * (1 + beta * r ** 2) - rho) / (1 + 3 * beta * r ** 2)
-    return board, img, c0 + q * (r / np.maximum(rho, 1e-12))[:, None], xy.reshape(2, h, w, ss * ss)
+    def project(pts):                                                 # the truth: the radial warp inverted
+        q = np.asarray(pts, float) @ A.T + t - c0
+        rho = np.linalg.norm(q, axis=1)
+        r = rho.copy()
+        for _ in range(30):
+            r -= (r * (1 + beta * r ** 2) - rho) / (1 + 3 * beta * r ** 2)
+        return c0 + q * (r / np.maximum(rho, 1e-12))[:, None]
+    return board, img, project(board.corners_board()[:, :2]), xy.reshape(2, h, w, ss * ss), project
+
+
+def _warped_charuco(rng):
+    """_warped_charuco_with_map without the map: (board, image, true corners, sub-samples' board coordinates)."""
+    return _warped_charuco_with_map(rng)[:4]
 
 
 @pytest.fixture(scope="module")
@@ -366,7 +373,7 @@ def warped_fits():
     out = []
     for seed in (41, 42, 43, 44, 45):
         rng = np.random.default_rng(seed)
-        board, img, truth, xy = _warped_charuco(rng)
+        board, img, truth, xy, project = _warped_charuco_with_map(rng)
         axes = corner_axes(truth.reshape(board.inner[1], board.inner[0], 2))
         e_i, e_j, k_i, k_j = axes
         a = rng.uniform(0, 2 * np.pi, len(truth))
@@ -375,7 +382,7 @@ def warped_fits():
         f1, s1, ok1, info = refine_edge_model(img, start, m * e_i, m * e_j, k_i, k_j)
         f2, s2, ok2 = refit_cross(img, np.where(ok1[:, None], f1, np.nan), e_i, e_j, k_i, k_j, m, info["edge_sigma"],
                                   None, 1.0)
-        out.append((board, img, truth, xy, axes, (f1, s1, ok1, info), (f2, s2, ok2)))
+        out.append((board, img, truth, xy, axes, (f1, s1, ok1, info), (f2, s2, ok2), project))
     return out
 
 
@@ -387,7 +394,7 @@ def test_fit_along_the_lines_is_three_times_as_accurate_as_the_clean_cell(warped
     0.017-0.029 px against 0.047-0.091 px), no corner is off by more than 0.15 px, and at least 97%
     of the clean-cell fits are refitted (the rest keep their first fit in charuco.py)."""
     e1, e2, n1, n2 = [], [], 0, 0
-    for board, img, truth, xy, axes, (f1, s1, ok1, info), (f2, s2, ok2) in warped_fits:
+    for board, img, truth, xy, axes, (f1, s1, ok1, info), (f2, s2, ok2), _ in warped_fits:
         both = ok1 & ok2
         e1.append(f1[both] - truth[both])
         e2.append(f2[both] - truth[both])
@@ -410,11 +417,45 @@ def test_sigma_of_the_fit_along_the_lines_is_its_error(warped_fits):
         e = np.concatenate([f[0][f[2]] - t[f[2]] for f, t in fits])
         s = np.concatenate([f[1][f[2]] for f, t in fits])
         return np.sqrt(np.mean(e ** 2)) / np.sqrt(np.mean(s ** 2)), np.sqrt(np.mean((e / s[:, None]) ** 2))
-    new = ratios([((f2, s2, ok2), truth) for _, _, truth, _, _, _, (f2, s2, ok2) in warped_fits])
-    both = [(ok1 & ok2) for *_, (f1, s1, ok1, _), (f2, s2, ok2) in warped_fits]
-    old = ratios([((f1, s1, b), truth) for (_, _, truth, _, _, (f1, s1, _, _), _), b in zip(warped_fits, both)])
+    new = ratios([((f2, s2, ok2), truth) for _, _, truth, _, _, _, (f2, s2, ok2), _ in warped_fits])
+    both = [(ok1 & ok2) for *_, (f1, s1, ok1, _), (f2, s2, ok2), _ in warped_fits]
+    old = ratios([((f1, s1, b), truth) for (_, _, truth, _, _, (f1, s1, _, _), _, _), b in zip(warped_fits, both)])
     assert all(0.8 <= r <= 1.25 for r in new), new
     assert not all(0.8 <= r <= 1.25 for r in old), old
+
+
+def _on_markers(board, xy):
+    """(H, W) bool: a pixel with a sub-sample (board coordinates xy, mm) on a marker; and the
+    sub-samples' square coordinates fx, fy (corner (i, j) at (i + 1, j + 1))."""
+    fx, fy = xy[0] / board.square_mm + 1.0, xy[1] / board.square_mm + 1.0
+    p, q = np.floor(fx).astype(int), np.floor(fy).astype(int)
+    inside = (p >= 0) & (p < board.squares[0]) & (q >= 0) & (q < board.squares[1])
+    white = inside & (board.marker_ids()[np.clip(q, 0, board.squares[1] - 1), np.clip(p, 0, board.squares[0] - 1)] >= 0)
+    a, b = fx - p, fy - q
+    lo, hi = board.margin, 1 - board.margin
+    return (white & (a >= lo) & (a < hi) & (b >= lo) & (b < hi)).any(-1), fx, fy
+
+
+def test_decoded_markers_cover_their_pixels(warped_fits):
+    """charuco_refine.near_markers from the markers' true corners (OpenCV's object points through the
+    drawing's map): every pixel with a sub-sample on a marker lies within a pixel's half-diagonal (and
+    0.3 px for the straight sides of a warped marker) of its quadrilateral, and every pixel it flags
+    with no reach has its centre on a marker or is next to one that has (cv2.fillPoly takes the
+    pixels its outline touches: 13% more on these boards)."""
+    from scipy import ndimage
+
+    from harness.detect.charuco_refine import PIXEL_HALF, near_markers
+
+    for board, img, _, xy, *_, project in warped_fits:
+        obj = np.asarray(board.cv_board().getObjPoints(), float)[:, :, :2] - board.square_mm   # OpenCV frame -> ours
+        quads = project(obj.reshape(-1, 2)).reshape(-1, 4, 2)
+        on, _, _ = _on_markers(board, xy)
+        assert on.sum() > 100
+        assert not (on & ~near_markers(img.shape, quads, PIXEL_HALF + 0.3)).any()
+        centre = _on_markers(board, xy.mean(-1, keepdims=True))[0]
+        flagged = near_markers(img.shape, quads, 0.0)
+        assert (flagged & centre).sum() >= 0.8 * flagged.sum()
+        assert not (flagged & ~ndimage.binary_dilation(centre, np.ones((3, 3), bool))).any()
 
 
 def test_marker_pixels_stay_out_of_the_fit(warped_fits):
@@ -427,15 +468,9 @@ def test_marker_pixels_stay_out_of_the_fit(warped_fits):
     from harness.detect.charuco_refine import HALF_SQUARE, SLACK_PX, marker_side_mask
     from harness.detect.subpix import EDGE_MARGIN
 
-    for board, img, truth, xy, (e_i, e_j, k_i, k_j), (f1, s1, ok1, info), _ in warped_fits:
+    for board, img, truth, xy, (e_i, e_j, k_i, k_j), (f1, s1, ok1, info), _, _ in warped_fits:
         cut = marker_side_mask(img.shape, truth, e_i, e_j, board.margin, info["edge_sigma"], k_i, k_j)
-        fx, fy = xy[0] / board.square_mm + 1.0, xy[1] / board.square_mm + 1.0
-        p, q = np.floor(fx).astype(int), np.floor(fy).astype(int)
-        inside = (p >= 0) & (p < board.squares[0]) & (q >= 0) & (q < board.squares[1])
-        white = inside & (board.marker_ids()[np.clip(q, 0, board.squares[1] - 1), np.clip(p, 0, board.squares[0] - 1)] >= 0)
-        a, b = fx - p, fy - q
-        lo, hi = board.margin, 1 - board.margin
-        in_marker = (white & (a >= lo) & (a < hi) & (b >= lo) & (b < hi)).any(-1)      # (H, W): a sub-sample on a marker
+        in_marker, fx, fy = _on_markers(board, xy)
         # pixels near a corner: within HALF_SQUARE of it in board coordinates (mean of the sub-samples)
         cx, cy = fx.mean(-1) - 1.0, fy.mean(-1) - 1.0             # in squares, corner (i, j) at (i, j)
         nx = board.inner[0]

@@ -38,13 +38,11 @@ contrast or edge width unlike the image's other corners (charuco_starts.unlike_o
 another corner's X junction (_coincident), or fits with an outlying sigma_px (refine.uncertain), is
 dropped. The corners that no confirmed marker touches are then grown into from the accepted ones
 along the board's lines (charuco_grow: one X junction near the lines' prediction, with the colour
-order of its id). Last, every corner is fitted again in the cross along its two board lines, half a
-square each way, with the markers' pixels left out (charuco_refine.refit_cross): the clean cell gives
-the edge model too few edge pixels (on the random ChArUco sweep, seeds 0-5: RMS error 0.051 px per
-coordinate, 1.3x the RMS of its sigma_px, 2.2x where the cell is 3-4 px), the cross 4-5x as many
-(0.017 px, 1.03x); a corner whose refit fails or moves by more than COINCIDENT_PX keeps its first
-fit. The note counts every dropped corner by its reason, the corners without a confirmed marker
-beside them, the grown ones and those that kept their first fit.
+order of its id). Last, every corner is fitted again in the cross along its two board lines, the
+markers' pixels left out (charuco_refine: the clean cell gives the edge model too few edge pixels;
+random ChArUco sweep, seeds 0-5: RMS 0.051 -> 0.017 px); one whose refit fails or moves by more than
+COINCIDENT_PX keeps its first fit. The note counts every dropped corner by its reason, the corners
+without a confirmed marker beside them, the grown ones and those that kept their first fit.
 """
 from __future__ import annotations
 
@@ -288,10 +286,9 @@ def detect_charuco(img: np.ndarray, board: CharucoBoard, valid=None) -> ImageRes
         if twin.any():
             dropped["fitted onto the X junction of another corner"] = dropped.get(
                 "fitted onto the X junction of another corner", 0) + int(twin.sum())
-    out, sigma, crossed = _refit_along_lines(img, board, out, sigma, look, axes, valid)
-    if crossed < np.isfinite(out[:, 0]).sum():
-        notes.append(f"{int(np.isfinite(out[:, 0]).sum() - crossed)} corners kept their clean-cell fit: the fit along "
-                     "their lines failed")
+    out, sigma, crossed = _refit_along_lines(img, board, out, sigma, look, axes, valid, mc[known])
+    if (kept := np.isfinite(out[:, 0]) & ~crossed).any():
+        notes.append(f"{int(kept.sum())} corners kept their clean-cell fit: the fit along their lines failed")
     wild = uncertain(sigma)
     ok_s = np.isfinite(sigma)
     if ok_s.sum() >= 4:     # the mirror of refine.uncertain: a fit far below the image's noise matched its few
@@ -429,18 +426,17 @@ def _refine(img, board: CharucoBoard, mk: _Markers, uv: np.ndarray, valid):
     return out, sigma, fitted, strayed, look, (e[:, 0], e[:, 1])
 
 
-def _refit_along_lines(img, board: CharucoBoard, uv, sigma, look, marker_axes, valid):
+def _refit_along_lines(img, board: CharucoBoard, uv, sigma, look, marker_axes, valid, quads):
     """The last fit of every corner in the cross along its board lines, marker pixels left out
-    (charuco_refine): the board axes from its markers, else (grown corners) from its fitted neighbours,
-    the lines' curvature from those. (uv, sigma, how many corners the refit gave); a corner whose refit
-    fails keeps its clean-cell fit."""
+    (charuco_refine; quads: the decoded markers of this board's ids): the board axes from its markers,
+    else (grown corners) from its fitted neighbours, the lines' curvature from those. (uv, sigma, ok
+    (n,): refitted); a corner whose refit fails keeps its clean-cell fit."""
     g_i, g_j, k_i, k_j = corner_axes(uv.reshape(board.inner[1], board.inner[0], 2))
     m_i, m_j = marker_axes
     use_m = np.isfinite(m_i).all(1) & np.isfinite(m_j).all(1)
     e_i, e_j = np.where(use_m[:, None], m_i, g_i), np.where(use_m[:, None], m_j, g_j)
-    k_i = k_i * np.where((e_i * g_i).sum(1) < 0, -1.0, 1.0)      # a curvature's sign goes with its line's normal
-    k_j = k_j * np.where((e_j * g_j).sum(1) < 0, -1.0, 1.0)
-    fit, sig, ok = refit_cross(img, uv, e_i, e_j, k_i, k_j, board.margin, look[:, 1], valid, COINCIDENT_PX)
+    k_i, k_j = (k * np.where((e * g).sum(1) < 0, -1.0, 1.0) for k, e, g in ((k_i, e_i, g_i), (k_j, e_j, g_j)))
+    fit, sig, ok = refit_cross(img, uv, e_i, e_j, k_i, k_j, board.margin, look[:, 1], valid, COINCIDENT_PX, quads)
     out, s = uv.copy(), sigma.copy()
     out[ok], s[ok] = fit[ok], sig[ok]
-    return out, s, int(ok.sum())
+    return out, s, ok

@@ -17,20 +17,27 @@ HALF_SQUARE of the corner along both board axes (half the way to the next corner
 corner's own cross ends where this one's begins) and leaves out those beside a marker: the pixels
 that lie farther than the margin from both lines (the lines curved as in the edge model), less the
 edge's reach (EDGE_MARGIN edge widths plus SLACK_PX for the local map's error): the marker of any
-of the four squares. What stays is a cross along the two lines, four arms of half a square, whose edges give
-the fit 4-5x the edge pixels of the clean cell. One mask serves all corners of an image: a corner's
+of the four squares; and the pixels near the decoded markers themselves (at the rim of an HH image
+the local map's prediction of a marker's border, from the corner's axes, is off by a few px where
+the scale changes fast along an arm: on scenes/charuco_rim.toml seed 16 at 1024 px, 120-135 deg,
+41 corners at RMS error 0.053 px against an RMS sigma_px of 0.037 without this, 42 at 0.032 against
+0.033 with it; the random sweep unchanged). What stays is a
+cross along the two lines, four arms of half a square, whose edges give the fit 4-5x the edge
+pixels of the clean cell. One mask serves all corners of an image: a corner's
 arms never reach another corner's left-out pixels (those lie beyond the margin along both of that
 corner's axes, within half a square of it). A corner whose refit fails, or moves more than
 charuco.COINCIDENT_PX (then it is no longer the same X junction), keeps its first fit.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .subpix import EDGE_MARGIN, WINDOW_SQUARES, refine_edge_model
 
 HALF_SQUARE = 0.5           # the cross's arms, in squares along each board axis from the corner
 SLACK_PX = 0.5              # px kept off the markers beyond the edge's reach: the local map's error
+PIXEL_HALF = 0.5 ** 0.5     # px: a pixel's half-diagonal (a decoded marker's pixels are judged by their centres)
 
 
 def marker_side_mask(shape, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray, margin: float,
@@ -70,12 +77,28 @@ def marker_side_mask(shape, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray, ma
     return out
 
 
+def near_markers(shape, quads: np.ndarray, reach: float) -> np.ndarray:
+    """(H, W) bool: the pixels whose centres lie within reach px of a decoded marker's quadrilateral
+    (quads (m, 4, 2), its corners as cv2.aruco refined them) or inside it."""
+    inside = np.zeros(shape, np.uint8)
+    for q in np.asarray(quads, float).reshape(-1, 4, 2):
+        if np.isfinite(q).all():
+            cv2.fillPoly(inside, [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2)], 1, shift=4)
+    if not inside.any():
+        return inside.astype(bool)
+    return cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= reach
+
+
 def refit_cross(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarray, k_i: np.ndarray,
-                k_j: np.ndarray, margin: float, edge_sigma: np.ndarray, valid, max_move: float):
+                k_j: np.ndarray, margin: float, edge_sigma: np.ndarray, valid, max_move: float, marker_quads=None):
     """The edge model refitted at the corners uv (n, 2; NaN: none) in the cross along their lines
     (module docstring); e_i, e_j (n, 2) one square along each board axis, k_i, k_j the lines'
-    curvatures, edge_sigma (n,) the first fits' edge widths. Returns (uv, sigma, ok) of the refit,
-    ok False (and NaN) where it failed or moved more than max_move px from uv."""
+    curvatures, edge_sigma (n,) the first fits' edge widths; marker_quads (m, 4, 2): the decoded
+    markers, whose pixels are left out too (near_markers, within a pixel's half-diagonal: with the
+    edge's reach too, 2 px, the thin strips of 2-3 px cells lost their edges; random ChArUco sweep seeds
+    0-5: 98.3% -> 98.0% of the corners found, RMS / RMS sigma_px up to 1.25 in a bin against 1.09).
+    Returns (uv, sigma, ok) of the refit, ok False (and NaN) where it failed or
+    moved more than max_move px from uv."""
     n = len(uv)
     have = np.isfinite(uv).all(1) & np.isfinite(e_i).all(1) & np.isfinite(e_j).all(1)
     out, sigma, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
@@ -85,6 +108,8 @@ def refit_cross(img: np.ndarray, uv: np.ndarray, e_i: np.ndarray, e_j: np.ndarra
     mask = ~marker_side_mask(img.shape, uv[idx], e_i[idx], e_j[idx], margin, edge_sigma[idx], k_i[idx], k_j[idx])
     if valid is not None:
         mask &= np.asarray(valid, bool)
+    if marker_quads is not None and len(marker_quads):
+        mask &= ~near_markers(img.shape, marker_quads, PIXEL_HALF)
     f = HALF_SQUARE / WINDOW_SQUARES                        # subpix's window spans WINDOW_SQUARES of the vectors
     fit, sig, good, _ = refine_edge_model(img, uv[idx], f * e_i[idx], f * e_j[idx], k_i[idx], k_j[idx], valid=mask)
     good &= np.linalg.norm(fit - uv[idx], axis=1) <= max_move
