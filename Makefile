@@ -16,9 +16,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --no-compile -e '.[test]'
 	@touch $(STAMP)
 
-# on both cores (pytest-xdist, issue 19): tests sharing a module fixture run in one worker (tests/conftest.py)
+# on both cores (pytest-xdist, issue 19): tests sharing a module fixture run in one worker (tests/conftest.py).
+# Bytecode caching on for the run: with PYTHONDONTWRITEBYTECODE set (as on these machines) and the
+# --no-compile install, every process (xdist, pool and Dask workers, subprocesses) compiled numpy,
+# scipy, pandas and dask from source again; the first process now writes the .pyc files the others read.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder tests
+	env -u PYTHONDONTWRITEBYTECODE $(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder tests
 
 synth-bench: $(STAMP)
 	.venv/bin/hhcal bench
