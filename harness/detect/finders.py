@@ -37,6 +37,26 @@ def sb(img8, board, valid=None) -> Found:
     return Found(c.reshape(-1, 2).astype(np.float64) if ok else None)
 
 
+def sb_first(img8, board, valid=None) -> Found:
+    """SB, first without CALIB_CB_ACCURACY, then as `sb` where that finds no board (issue 19).
+
+    ACCURACY is 70-80% of SB's time (measured: 0.06-0.08 against 0.25-0.27 s per 1024 px image,
+    0.24-0.27 against 1.20-1.29 s at 2048 px), and the sub-pixel corners it buys are replaced
+    anyway (cornerSubPix, then the edge model). Where no board is found without it, `sb` runs from
+    OpenCV's initial random state (SB draws from that generator), which is the state a fresh search
+    starts in (search_fresh: this is the first finder), so such an image is searched exactly as
+    before, and every finder after it sees the state it saw before. On 87 images (bench_detect,
+    synth-bench, the accuracy scene, the three real sets) the same boards are found, and the
+    corners' RMS against truth per zenith bin is unchanged (synth-bench 0.0307 / 0.0310 px, the
+    accuracy scene 0.0195 / 0.0194); corners whose fit is poorly constrained can end elsewhere from
+    the other start (up to 0.39 px on one synth-bench image, 0.23 px on a Fisheye190deg photo)."""
+    ok, c = cv2.findChessboardCornersSB(img8, board.inner, flags=SB_FLAGS & ~cv2.CALIB_CB_ACCURACY)
+    if ok:
+        return Found(c.reshape(-1, 2).astype(np.float64))
+    cv2.setRNGSeed(0)
+    return sb(img8, board, valid)
+
+
 def classic(img8, board, valid=None) -> Found:
     """cv2.findChessboardCorners (adaptive threshold): finds some boards SB does not."""
     ok, c = cv2.findChessboardCorners(img8, board.inner, flags=CLASSIC_FLAGS)
@@ -77,7 +97,7 @@ def upsampled(finder, factor=2):
 # the others keep their order, so a board keeps its finder, and its corners, unless SB at 2x found
 # it before and now a cheaper finder does first.
 FINDERS = (
-    ("sb", None, sb),
+    ("sb", None, sb_first),
     ("sb-clahe", clahe, sb),
     ("classic", None, classic),
     ("classic-x2", clahe, upsampled(classic)),
