@@ -307,19 +307,24 @@ import json, sys
 from harness import detect as D
 from harness.dataset import load_dataset
 from harness.detect import finder_server
-from harness.detect.finders import FINDERS, search, search_fresh
+from harness.detect.finders import FINDERS, sb, search, search_fresh
 
 ds = load_dataset(sys.argv[1])
 board = D.scene_board(ds.scene)
 img8 = [D.to_uint8(D.read_image(p)) for p in ds.image_paths[:20]]
-# the finders in the order that showed the leak (issue 19 put the cheap ones before SB at 2x)
-LEGACY = tuple({f[0]: f for f in FINDERS}[n] for n in ("sb", "sb-clahe", "sb-x2", "classic", "classic-x2", "xgrid", "grow"))
+# the finders in the order that showed the leak (issue 19 put the cheap ones before SB at 2x), SB first with
+# CALIB_CB_ACCURACY as when it was measured (finders.sb_first resets the generator before that call, which
+# would hide the leak in the control)
+LEGACY = tuple(("sb", None, sb) if n == "sb" else {f[0]: f for f in FINDERS}[n]
+               for n in ("sb", "sb-clahe", "sb-x2", "classic", "classic-x2", "xgrid", "grow"))
 for im in img8[:19]:
     search(im, board, LEGACY)               # in this process: OpenCV's state accumulates
 polluted = search(img8[19], board, LEGACY)  # control: no isolation, after 19 other images
 fresh = search_fresh(img8[19], board, LEGACY)    # this process, OpenCV's generator reset (blind detection's way)
 isolated = finder_server.find(img8[19], board)   # a fresh child of the server, same moment
+current = search_fresh(img8[19], board)          # blind detection's finders as they are, after the same 19 images
 print(json.dumps({"polluted": [polluted[0] is not None, polluted[1]],
+                  "current": [current[0] is not None, current[1]],
                   "fresh": [fresh[0] is not None, fresh[1]],
                   "isolated": [isolated[0] is not None, isolated[1]]}))
 """
@@ -340,6 +345,7 @@ def test_finders_do_not_depend_on_the_images_searched_before(many_boards):
     got = json.loads(p.stdout.strip().splitlines()[-1])
     assert got["isolated"][0], f"isolated search missed the board: {got['isolated'][1]}"
     assert got["fresh"][0], f"the search from the reset generator missed the board: {got['fresh'][1]}"
+    assert got["current"][0], f"blind detection's own finders missed the board: {got['current'][1]}"
     assert not got["polluted"][0], ("the control found the board after 19 other images in one process: the state "
                                     "leak no longer reproduces, so this test no longer shows isolation matters")
 
